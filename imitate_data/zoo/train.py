@@ -57,6 +57,8 @@ class SACConfig:
     checkpoint_minutes: float = 5.0
     # bf16 autocast of the update's matmuls (AMX); the returns are what decides whether it holds.
     bf16: bool = False
+    # Adam's fused CPU kernel: one pass over the parameters instead of a dozen (5% here).
+    fused_adam: bool = False
 
 
 class ReplayBuffer:
@@ -105,8 +107,9 @@ class SAC:
         self.critic_target.requires_grad_(False)
         self.log_alpha = torch.zeros(1, requires_grad=True)
         self.target_entropy = -float(act_dim)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        fused = cfg.fused_adam or None
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, fused=fused)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, fused=fused)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
 
     def _autocast(self):
