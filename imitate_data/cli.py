@@ -1,4 +1,6 @@
-"""imitate-data list | build NAME... | info NAME | verify NAME | export NAME --format d4rl|minari"""
+"""imitate-data list | build NAME... | info NAME | verify NAME | export NAME --format d4rl|minari
+
+build, info, verify and export take ``--source d4rl|minari`` for imported data (see ``importers``)."""
 from __future__ import annotations
 
 import argparse
@@ -6,9 +8,9 @@ import json
 import sys
 from pathlib import Path
 
-from imitate_data import compose, storage
-from imitate_data.dataset import build_dataset, load_dataset
-from imitate_data.registry import DatasetSizes, list_datasets, parse_name
+from imitate_data import compose, importers, storage
+from imitate_data.dataset import build_dataset, load_dataset, load_splits
+from imitate_data.registry import Composition, DatasetSizes, list_datasets, parse_name
 
 
 def _disk_mb(dataset_id: str) -> float:
@@ -16,39 +18,61 @@ def _disk_mb(dataset_id: str) -> float:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file() and not p.is_symlink()) / 1e6
 
 
+def _recipe(args) -> tuple[Composition, compose.SplitRecipe, list[str]]:
+    """The composition, its recipe and what keeps it from being ready, for zoo data or an import."""
+    sizes = DatasetSizes.parse(args.sizes)
+    if args.source == "zoo":
+        comp = parse_name(args.name)
+        return comp, compose.recipe(comp, sizes), compose.status(comp, sizes)
+    comp, _ = importers.composition(args.name, args.source)
+    recipe = importers.imported_recipe(args.name, args.source, sizes)
+    return comp, recipe, compose.splits_status(recipe)
+
+
 def cmd_list(args) -> int:
     for name in list_datasets():
         problems = compose.status(parse_name(name), DatasetSizes.parse(args.sizes))
         print(f"{name:32s} {'ready' if not problems else 'not built'}")
+    imported = importers.imported_compositions()
+    if imported:
+        print("\nimported (--source):")
+    for source, name, sizes in imported:
+        ready = not compose.splits_status(importers.imported_recipe(name, source, sizes))
+        print(f"{name:32s} {'ready' if ready else 'incomplete'}  --source {source}  "
+              f"({importers.namespace(source, sizes)})")
     return 0
 
 
 def cmd_build(args) -> int:
     for name in args.names:
-        build_dataset(name, DatasetSizes.parse(args.sizes), force=args.force, progress=not args.quiet)
-        print(f"{parse_name(name).name}: ready")
+        if args.source == "zoo":
+            build_dataset(name, DatasetSizes.parse(args.sizes), force=args.force, progress=not args.quiet)
+        else:
+            _load(args, name)  # imports what is missing or changed
+        print(f"{importers.composition(name, args.source)[0].name}: ready")
     return 0
 
 
 def cmd_info(args) -> int:
-    comp = parse_name(args.name)
+    comp, recipe, problems = _recipe(args)
     sizes = DatasetSizes.parse(args.sizes)
-    problems = compose.status(comp, sizes)
-    info = {"name": comp.name, "status": "ready" if not problems else problems,
-            "minari_ids": {s: comp.split_id(s, sizes) for s in ("offline", "expert")},
-            "sources": comp.source_ids(sizes)}
+    info = {"name": comp.name, "source": args.source, "status": "ready" if not problems else problems,
+            "minari_ids": recipe.split_ids,
+            "sources": {"offline": recipe.offline_source, "expert": recipe.expert_source}}
     if not problems:
-        meta = storage.read_metadata(comp.split_id("offline", sizes))
-        ds = load_dataset(comp.name, build=False, sizes=sizes)
+        ds = load_splits(comp, sizes, recipe.split_ids)
+        meta = ds.metadata
         info.update({
             "offline_transitions": len(ds.offline), "offline_episodes": ds.offline.num_episodes,
             "expert_transitions_in_offline": int(ds.offline.is_expert.sum()),
             "expert_split_transitions": len(ds.expert),
             "ref_min_score": meta["ref_min_score"], "ref_max_score": meta["ref_max_score"],
             "d4rl_ref_scores": [meta["d4rl_ref_min_score"], meta["d4rl_ref_max_score"]],
-            "content_sha256": meta["content_sha256"], "zoo": meta["imitate_data"]["zoo"],
+            "content_sha256": meta["content_sha256"],
+            **({"zoo": meta["imitate_data"]["zoo"]} if args.source == "zoo" else
+               {"inputs": meta["imitate_data"]["inputs"], "evaluation_note": ds.evaluation_note}),
             "disk_mb": {sid: round(_disk_mb(sid), 1)
-                        for sid in list(comp.source_ids(sizes).values()) + list(info["minari_ids"].values())},
+                        for sid in [recipe.offline_source, recipe.expert_source, *recipe.split_ids.values()]},
         })
     print(json.dumps(info, indent=2))
     return 0
@@ -57,16 +81,20 @@ def cmd_info(args) -> int:
 def cmd_verify(args) -> int:
     from imitate_data.verify import verify
 
-    comp = parse_name(args.name)
+    comp, _ = importers.composition(args.name, args.source)
     sizes = DatasetSizes.parse(args.sizes)
-    problems = verify(comp.name, sizes, progress=not args.quiet)
+    problems = verify(comp.name, sizes, progress=not args.quiet, source=args.source)
     if not problems:
         print(f"{comp.name}: OK (checksums, Minari integrity rules, caches)")
         return 0
     print(f"{comp.name}: {len(problems)} problem(s):")
     for p in problems:
         print(f"  - {p}")
-    print(f"Rebuild with: {compose.rebuild_hint(comp.name, sizes)}")
+    if args.source == "zoo":
+        print(f"Rebuild with: {compose.rebuild_hint(comp.name, sizes)}")
+    else:
+        print(f"Import again: delete {storage.minari_root() / importers.namespace(args.source, sizes) / comp.task} "
+              f"and run `imitate-data build {comp.name} --source {args.source} ...` with the original data.")
     return 1
 
 
@@ -83,11 +111,15 @@ def parse_files(items: list[str] | None) -> dict[str, str] | None:
     return files
 
 
+def _load(args, name: str):
+    return load_dataset(name, progress=not args.quiet, sizes=DatasetSizes.parse(args.sizes), source=args.source,
+                        files=parse_files(args.file), folder=args.d4rl_dir, download=args.download)
+
+
 def cmd_export(args) -> int:
     from imitate_data.export import export_d4rl, export_minari
 
-    ds = load_dataset(args.name, progress=not args.quiet, sizes=DatasetSizes.parse(args.sizes), source=args.source,
-                      files=parse_files(args.file), folder=args.d4rl_dir, download=args.download)
+    ds = _load(args, args.name)
     if args.format == "d4rl":
         for path in export_d4rl(ds, args.output or Path(".")):
             print(path)
@@ -118,12 +150,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--output", type=Path, default=None,
                    help="d4rl: the folder (default .); minari: the Minari root (default: the current one)")
     p.add_argument("--id", default=None, help="minari: id prefix, the splits become PREFIX/offline-v0 and PREFIX/expert-v0")
-    p.add_argument("--source", choices=["zoo", "d4rl", "minari"], default="zoo",
-                   help="compose from our zoo (default), D4RL's files or Minari datasets")
-    p.add_argument("--file", action="append", metavar="LEVEL=PATH", help="--source d4rl: a D4RL file per level")
-    p.add_argument("--d4rl-dir", default=None, help="--source d4rl: the folder holding hopper_random-v2.hdf5 ...")
-    p.add_argument("--download", action="store_true", help="--source minari: let Minari download missing datasets")
     p.set_defaults(func=cmd_export)
+    for command in ("build", "info", "verify", "export"):
+        p = sub.choices[command]
+        p.add_argument("--source", choices=["zoo", *importers.SOURCES], default="zoo",
+                       help="our zoo's data (default), or data imported from D4RL's files or Minari datasets")
+    for command in ("build", "export"):
+        p = sub.choices[command]
+        p.add_argument("--file", action="append", metavar="LEVEL=PATH", help="--source d4rl: a D4RL file per level")
+        p.add_argument("--d4rl-dir", default=None, help="--source d4rl: the folder holding hopper_random-v2.hdf5 ...")
+        p.add_argument("--download", action="store_true", help="--source minari: let Minari download missing datasets")
     for p in sub.choices.values():
         p.add_argument("--quiet", action="store_true", help="no progress bars")
         p.add_argument("--sizes", default=None, help="a non-canonical variant, e.g. "

@@ -105,7 +105,7 @@ def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes:
     if source != "zoo":
         comp, split_ids = importers.prepare(name, source, sizes=sizes, files=files, folder=folder, download=download,
                                             build_missing=build, progress=progress)
-        return _load_splits(comp, sizes, split_ids)
+        return load_splits(comp, sizes, split_ids)
     if files is not None or folder is not None or download:
         raise ValueError("files=, folder= and download= are for imported data: pass source='d4rl' or 'minari'.")
     comp, _ = importers.composition(name, source)
@@ -118,10 +118,11 @@ def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes:
         problems = compose.status(comp, sizes)
         if problems:
             raise DatasetError(f"{comp.name}: still not ready after building: {'; '.join(problems)}")
-    return _load_splits(comp, sizes, compose.recipe(comp, sizes).split_ids)
+    return load_splits(comp, sizes, compose.recipe(comp, sizes).split_ids)
 
 
-def _load_splits(comp: Composition, sizes: DatasetSizes, split_ids: dict[str, str]) -> ImitationDataset:
+def load_splits(comp: Composition, sizes: DatasetSizes, split_ids: dict[str, str]) -> ImitationDataset:
+    """The splits ``split_ids`` as they are on disk, no status checks (``load_dataset`` makes them ready first)."""
     splits = {split: Transitions(**storage.load_cache(sid)) for split, sid in split_ids.items()}
     return ImitationDataset(comp.name, comp, sizes, splits["offline"], splits["expert"],
                             storage.read_metadata(split_ids["offline"]), split_ids)

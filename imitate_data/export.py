@@ -85,9 +85,9 @@ def export_minari(dataset: ImitationDataset, prefix: str | None = None, root: Pa
         metadata = {k: v for k, v in storage.read_metadata(sid).items() if k not in _MINARI_MANAGED}
         metadata["imitate_data"] = {**metadata.get("imitate_data", {}), "kind": "export", "exported_from": sid}
         episodes, sources = [], []
-        with storage.episode_groups(sid) as group:  # follows the external links into the sources
-            for i in range(storage.read_metadata(sid)["total_episodes"]):
-                episode = group(i)
+        with storage.episode_groups(sid) as groups:  # follows the external links into the sources
+            for i in range(len(groups)):
+                episode = groups[i]
                 episodes.append(Episode(**storage.read_episode(episode), seed=int(episode.attrs["seed"])))
                 sources.append(str(episode.attrs["source"]))
         with _minari_root(root):

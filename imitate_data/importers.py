@@ -509,6 +509,37 @@ def _source_id(ns: str, comp: Composition, level: str, inp: _Input, source: str)
     return f"{ns}/{comp.task}/{name}-v{VERSION}"
 
 
+def _split_ids(ns: str, comp: Composition) -> dict[str, str]:
+    return {split: f"{ns}/{comp.task}/{comp.minari_name}/{split}-v{VERSION}" for split in ("offline", "expert")}
+
+
+def imported_recipe(name: str, source: str, sizes: DatasetSizes = DatasetSizes()) -> compose.SplitRecipe:
+    """The recipe of composition ``name`` as imported from ``source`` earlier, read from its
+    offline split's metadata: what ``verify`` and ``info`` need, without the input files."""
+    comp, _ = composition(name, source)
+    split_ids = _split_ids(namespace(source, sizes), comp)
+    if not storage.exists(split_ids["offline"]):
+        how = ("--d4rl-dir FOLDER or --file LEVEL=PATH" if source == "d4rl" else "[--download]")
+        raise DatasetError(f"{comp.name} has not been imported from {source} ({split_ids['offline']} is not in "
+                           f"{storage.minari_root()}): import it with `imitate-data build {comp.name} --source "
+                           f"{source} {how}` or load_dataset({comp.name!r}, source={source!r}, ...).")
+    recorded = storage.read_metadata(split_ids["offline"])["imitate_data"]["recipe"]
+    return compose.SplitRecipe(comp.name, recorded["offline_source"], recorded["expert_source"],
+                               recorded["expert_trajectories"], recorded["expert_split_steps"], split_ids)
+
+
+def imported_compositions() -> list[tuple[str, str, DatasetSizes]]:
+    """(source, composition name, sizes) of every import in the Minari root."""
+    found = []
+    root = storage.minari_root()
+    for source in SOURCES:
+        for offline in sorted(root.glob(f"{NAMESPACE}-{source}*/*/*/offline-v{VERSION}/data/metadata.json")):
+            recorded = storage.read_metadata(offline.parent.parent.relative_to(root).as_posix()).get("imitate_data", {})
+            if recorded.get("kind") == "split" and recorded.get("source") == source:
+                found.append((source, recorded["composition"], DatasetSizes(**recorded["sizes"])))
+    return found
+
+
 def plan(name: str, source: str, sizes: DatasetSizes, files: dict | None, folder: str | Path | None,
          download: bool) -> _Plan:
     if source not in SOURCES:
@@ -539,8 +570,7 @@ def plan(name: str, source: str, sizes: DatasetSizes, files: dict | None, folder
     else:
         n_expert, split_steps = sizes.n_expert(comp.task, comp.expert_level), sizes.expert_split_steps
     recipe = compose.SplitRecipe(comp.name, source_ids[levels[0]], source_ids[levels[1]], n_expert,
-                                 split_steps, {s: f"{ns}/{comp.task}/{comp.minari_name}/{s}-v{VERSION}"
-                                               for s in ("offline", "expert")})
+                                 split_steps, _split_ids(ns, comp))
     return _Plan(comp, source, sizes, inputs, source_ids, recipe, robotics)
 
 

@@ -211,27 +211,36 @@ def read_episode(group: h5py.Group) -> dict[str, np.ndarray]:
     return {key: group[key][()] for key in EPISODE_KEYS}
 
 
+class EpisodeGroups:
+    """``groups[i]``: the dataset's episode ``i`` (an HDF5 group); ``len(groups)``: how many
+    the file holds. External links resolve through files opened once each (HDF5 would
+    otherwise open and close the target file at every link)."""
+
+    def __init__(self, f: h5py.File, folder: Path, dataset_id: str, stack: contextlib.ExitStack):
+        self._f, self._folder, self._dataset_id, self._stack = f, folder, dataset_id, stack
+        self._targets: dict[str, h5py.File] = {}
+
+    def __len__(self) -> int:
+        return len(self._f)
+
+    def __getitem__(self, i: int) -> h5py.Group:
+        link = self._f.get(f"episode_{i}", getlink=True)
+        if not isinstance(link, h5py.ExternalLink):
+            return self._f[f"episode_{i}"]
+        if link.filename not in self._targets:
+            path = (self._folder / link.filename).resolve()
+            try:
+                self._targets[link.filename] = self._stack.enter_context(h5py.File(path, "r"))
+            except (OSError, ValueError) as e:
+                raise DatasetError(f"{self._dataset_id} links to {path}, which cannot be read ({e}).") from None
+        return self._targets[link.filename][link.path]
+
+
 @contextlib.contextmanager
-def episode_groups(dataset_id: str) -> Iterator[Callable[[int], h5py.Group]]:
-    """``group(i)``: the dataset's episode ``i``, external links resolved through files opened
-    once each (HDF5 would otherwise open and close the target file at every link)."""
-    folder = dataset_path(dataset_id) / "data"
+def episode_groups(dataset_id: str) -> Iterator[EpisodeGroups]:
+    """The episodes of ``dataset_id``'s HDF5 file, open for the ``with`` block."""
     with open_hdf5(dataset_id) as f, contextlib.ExitStack() as stack:
-        targets: dict[str, h5py.File] = {}
-
-        def group(i: int) -> h5py.Group:
-            link = f.get(f"episode_{i}", getlink=True)
-            if not isinstance(link, h5py.ExternalLink):
-                return f[f"episode_{i}"]
-            if link.filename not in targets:
-                path = (folder / link.filename).resolve()
-                try:
-                    targets[link.filename] = stack.enter_context(h5py.File(path, "r"))
-                except (OSError, ValueError) as e:
-                    raise DatasetError(f"{dataset_id} links to {path}, which cannot be read ({e}).") from None
-            return targets[link.filename][link.path]
-
-        yield group
+        yield EpisodeGroups(f, dataset_path(dataset_id) / "data", dataset_id, stack)
 
 
 def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
@@ -240,8 +249,8 @@ def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
 
     metadata = read_metadata(dataset_id)
     n, n_episodes = metadata["total_steps"], metadata["total_episodes"]
-    with episode_groups(dataset_id) as group:
-        first = group(0)
+    with episode_groups(dataset_id) as groups:
+        first = groups[0]
         obs_dim, act_dim = first["observations"].shape[1], first["actions"].shape[1]
         out = {
             "observations": np.empty((n, obs_dim), np.float32),
@@ -257,7 +266,7 @@ def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
         t = 0
         for i in tqdm(range(n_episodes), desc=f"flatten {dataset_id}", disable=not progress,
                       leave=False, dynamic_ncols=True):
-            episode_group = group(i)
+            episode_group = groups[i]
             episode = read_episode(episode_group)
             steps = len(episode["rewards"])
             if t + steps > n:

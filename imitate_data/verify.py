@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
-from imitate_data import compose, storage
+from imitate_data import compose, importers, storage
 from imitate_data.registry import DatasetSizes, parse_name
 
 
@@ -33,15 +33,13 @@ def verify_minari_dataset(dataset_id: str, progress: bool = False) -> list[str]:
     digests: list[str] = []
     steps = 0
     try:
-        with storage.open_hdf5(dataset_id) as f:
-            n_episodes = len(f)
-        if n_episodes != metadata["total_episodes"]:
-            problems.append(f"{dataset_id}: {n_episodes} episodes, metadata says {metadata['total_episodes']}")
-        with storage.episode_groups(dataset_id) as episode_group:
-            for i in tqdm(range(n_episodes), desc=f"verify {dataset_id}", disable=not progress, leave=False):
+        with storage.episode_groups(dataset_id) as groups:
+            if len(groups) != metadata["total_episodes"]:
+                problems.append(f"{dataset_id}: {len(groups)} episodes, metadata says {metadata['total_episodes']}")
+            for i in tqdm(range(len(groups)), desc=f"verify {dataset_id}", disable=not progress, leave=False):
                 where = f"{dataset_id} episode {i}"
                 try:
-                    group = episode_group(i)
+                    group = groups[i]
                     episode = storage.read_episode(group)
                 except (KeyError, OSError) as e:
                     problems.append(f"{where}: unreadable ({e})")
@@ -73,15 +71,24 @@ def verify_minari_dataset(dataset_id: str, progress: bool = False) -> list[str]:
     return problems
 
 
-def verify(name: str, sizes: DatasetSizes = DatasetSizes(), progress: bool = True) -> list[str]:
-    """Every problem of composition ``name``, its sources, its splits and their caches."""
-    comp = parse_name(name)
-    ids = list(comp.source_ids(sizes).values()) + [comp.split_id(s, sizes) for s in ("offline", "expert")]
+def verify(name: str, sizes: DatasetSizes = DatasetSizes(), progress: bool = True, source: str = "zoo") -> list[str]:
+    """Every problem of composition ``name`` (built from the zoo, or imported from ``source``
+    'd4rl' / 'minari'), its sources, its splits and their caches."""
+    if source == "zoo":
+        comp = parse_name(name)
+        recipe = compose.recipe(comp, sizes)
+    else:
+        try:
+            recipe = importers.imported_recipe(name, source, sizes)
+        except storage.DatasetError as e:
+            return [str(e)]
+    ids = [recipe.offline_source, recipe.expert_source, *recipe.split_ids.values()]
     missing = [sid for sid in ids if not storage.exists(sid)]
     if missing:
         return [f"{sid} is not built" for sid in missing]
     problems = [p for sid in ids for p in verify_minari_dataset(sid, progress)]
-    problems += compose.status(comp, sizes)
-    for split in ("offline", "expert"):
-        problems += [f"{comp.split_id(split, sizes)}: {p}" for p in storage.verify_cache_files(comp.split_id(split, sizes))]
+    # Zoo data is also checked against the shipped policies; imports have no inputs here to compare.
+    problems += compose.status(comp, sizes) if source == "zoo" else compose.splits_status(recipe)
+    for sid in recipe.split_ids.values():
+        problems += [f"{sid}: {p}" for p in storage.verify_cache_files(sid)]
     return sorted(set(problems), key=problems.index)

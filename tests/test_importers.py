@@ -4,6 +4,7 @@ split; for robotics the released ReCOIL code's), plus validation errors and roun
 from __future__ import annotations
 
 import importlib.util
+import json
 import shutil
 from pathlib import Path
 
@@ -459,3 +460,31 @@ def test_an_environment_that_cannot_be_made_says_what_to_install():
     spec = EnvSpec(id="AdroitHandPen-v1", entry_point="no_such_robotics_package.adroit:AdroitHandPenEnv")
     with pytest.raises(EnvironmentUnavailable, match=r"needs the module 'no_such_robotics_package'.*imitate-data\[robotics\]"):
         make_env(spec)
+
+
+def test_cli_builds_lists_describes_and_verifies_imported_data(fresh_root, d4rl_dir, capsys):
+    from imitate_data.cli import main
+
+    folder = str(d4rl_dir[0])
+    assert main(["info", "hopper-random+expert", "--source", "d4rl"]) == 2
+    assert "has not been imported from d4rl" in capsys.readouterr().err
+    assert main(["build", "hopper-random+expert", "--source", "d4rl", "--d4rl-dir", folder, "--quiet"]) == 0
+    assert capsys.readouterr().out.strip() == "hopper-random+expert: ready"
+    assert main(["list"]) == 0
+    imported = capsys.readouterr().out.split("imported (--source):")[1].split()
+    assert imported == ["hopper-random+expert", "ready", "--source", "d4rl", "(imitate-d4rl)"]
+    assert main(["info", "hopper-random+expert", "--source", "d4rl"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["status"] == "ready" and info["expert_split_transitions"] == 1000
+    assert info["sources"] == {"offline": "imitate-d4rl/hopper/random-v0", "expert": "imitate-d4rl/hopper/expert-v0"}
+    assert set(info["inputs"]) == {"random", "expert"}  # the sha256s of the files each level came from
+    assert main(["verify", "hopper-random+expert", "--source", "d4rl", "--quiet"]) == 0
+    assert "OK" in capsys.readouterr().out
+
+    path = storage.dataset_path("imitate-d4rl/hopper/expert-v0") / "data" / "main_data.hdf5"
+    with h5py.File(path, "r+") as f:
+        f["episode_3/rewards"][0] += 1.0
+    assert main(["verify", "hopper-random+expert", "--source", "d4rl", "--quiet"]) == 1
+    out = capsys.readouterr().out
+    assert "imitate-d4rl/hopper/expert-v0 episode 3: data does not match its sha256" in out
+    assert "imitate-data build hopper-random+expert --source d4rl" in out
