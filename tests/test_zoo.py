@@ -81,6 +81,8 @@ def test_ship_picks_expert_and_medium_and_hashes_them(tmp_path, monkeypatch):
     manifest = json.loads((zoo / "zoo.json").read_text())
     for level in ("expert", "medium"):
         assert manifest["hopper"][level]["sha256"] == policies.sha256_file(zoo / "hopper" / f"{level}.pt")
+    ship_module.plot_curve(run / "log.csv", "hopper", entry, tmp_path / "curve.png")
+    assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     monkeypatch.setenv("IMITATE_DATA_ZOO", str(zoo))
     policy = policies.load_policy("hopper", "expert", deterministic=True)
     assert policy(np.zeros(11), np.random.default_rng(0)).shape == (3,)

@@ -15,6 +15,7 @@ import argparse
 import csv
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -73,6 +74,38 @@ def choose(run_dir: Path, task: str, episodes: int, candidates: int) -> dict[str
     return out
 
 
+def plot_curve(log_csv: Path, task: str, entry: dict, path: Path) -> None:
+    """The run's evaluation curve (means +- std of the trainer's evaluations) with the shipped
+    snapshots marked and their ``ship``-measured returns."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(log_csv) as f:
+        rows = list(csv.DictReader(f))
+    steps = np.array([int(r["step"]) for r in rows])
+    mean = np.array([float(r["eval_return_mean"]) for r in rows])
+    std = np.array([float(r["eval_return_std"]) for r in rows])
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(steps, mean, label=f"evaluation ({entry['training']['config']['eval_episodes']} episodes)")
+    ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    for level, marker in (("expert", "*"), ("medium", "o")):
+        e = entry[level]
+        ax.plot(e["step"], e["return_deterministic"]["mean"], marker, markersize=10,
+                label=f"{level}: {e['return_deterministic']['mean']:.0f} ({e['return_deterministic']['episodes']} episodes)")
+    ax.axhline(D4RL_REF_SCORES[task][1], color="gray", linestyle="--", linewidth=1, label="D4RL expert reference")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("return")
+    ax.set_title(f"SAC {task}, seed {entry['training']['seed']}", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def ship(task: str, run_dir: Path, episodes: int = 100, candidates: int = 3, zoo: Path = SHIPPED_ZOO) -> dict:
     checkpoint = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
     cfg = SACConfig(**checkpoint["config"])
@@ -104,10 +137,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--run-dir", type=Path, default=None)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--candidates", type=int, default=3)
+    parser.add_argument("--results", type=Path, default=Path("results") / "zoo",
+                        help="where the run's log (<task>-log.csv) and learning curve (<task>.png) go")
+    parser.add_argument("--curve-only", action="store_true",
+                        help="only redraw the curve of the shipped entry from <results>/<task>-log.csv")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    entry = ship(args.task, args.run_dir or default_run_dir(args.task, args.seed), args.episodes, args.candidates)
-    print(json.dumps(entry, indent=2))
+    log_csv = args.results / f"{args.task}-log.csv"
+    if args.curve_only:
+        entry = json.loads((SHIPPED_ZOO / "zoo.json").read_text())[args.task]
+    else:
+        run_dir = args.run_dir or default_run_dir(args.task, args.seed)
+        entry = ship(args.task, run_dir, args.episodes, args.candidates)
+        print(json.dumps(entry, indent=2))
+        args.results.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(run_dir / "log.csv", log_csv)
+    plot_curve(log_csv, args.task, entry, args.results / f"{args.task}.png")
 
 
 if __name__ == "__main__":
