@@ -98,10 +98,16 @@ def card(name: str) -> str:
     return "\n".join(lines)
 
 
+def _train_command(task: str, config: dict) -> str:
+    flags = "".join(f" --{flag.replace('_', '-')}" for flag in ("bf16", "fused_adam") if config.get(flag))
+    return f"`python -m imitate_data.zoo.train --task {task} --seed {config['seed']}{flags}`"
+
+
 def zoo_table() -> str:
     manifest = policies.zoo_manifest()
     rows = ["| task | expert return (deterministic) | expert (sampled) | medium (deterministic) | medium / expert | D4RL expert reference | expert / medium snapshot (env steps) | run length when shipped |",
             "|---|---|---|---|---|---|---|---|"]
+    commands, curves = [], []
     for task in TASKS:
         entry = manifest.get(task)
         if entry is None:
@@ -113,10 +119,14 @@ def zoo_table() -> str:
                     f"{m['return_deterministic']['mean']:.0f} ± {m['return_deterministic']['std']:.0f} | "
                     f"{m['fraction_of_expert']:.2f} | {D4RL_REF_SCORES[task][1]} | {e['step']} / {m['step']} | "
                     f"{entry['training']['env_steps_trained']} |")
+        commands.append(f"- {task}: {_train_command(task, entry['training']['config'])}")
+        if (ROOT / "results" / "zoo" / f"{task}.png").exists():
+            curves.append(f"![SAC {task}](results/zoo/{task}.png)")
     return "\n".join(rows) + (
-        "\n\nTrained by `python -m imitate_data.zoo.train --task TASK --seed 0`; returns measured by "
-        "`python -m imitate_data.zoo.ship --task TASK --episodes 100 --candidates 3` over 100 seeded "
-        "episodes, and recorded in `imitate_data/zoo/zoo.json`.")
+        "\n\nReturns measured by `python -m imitate_data.zoo.ship --task TASK --episodes 100 --candidates 3` "
+        "over 100 seeded episodes and recorded in `imitate_data/zoo/zoo.json`; ship also copies the run's "
+        "evaluation log to `results/zoo/TASK-log.csv` and draws the curves below. Trained by:\n\n"
+        + "\n".join(commands) + "\n\n" + "\n".join(curves))
 
 
 HEADER = """# datasets.md: the imitate-data benchmark datasets
