@@ -11,6 +11,7 @@ cards in datasets.md are rendered from those files and say "pending" where none 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -20,6 +21,7 @@ import numpy as np
 from imitate_data import build_dataset, load_dataset, policies
 from imitate_data.registry import COMPOSITIONS, D4RL_REF_SCORES, TASKS, DatasetSizes
 from imitate_data.storage import dataset_path
+from imitate_data.zoo.train import SACConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results" / "datasets"
@@ -99,8 +101,14 @@ def card(name: str) -> str:
 
 
 def _train_command(task: str, config: dict) -> str:
-    flags = "".join(f" --{flag.replace('_', '-')}" for flag in ("bf16", "fused_adam") if config.get(flag))
-    return f"`python -m imitate_data.zoo.train --task {task} --seed {config['seed']}{flags}`"
+    """The trainer's command line: the seed, then every option that differs from SACConfig's."""
+    defaults = dataclasses.asdict(SACConfig())
+    options = [f"--seed {config['seed']}"]
+    for name, value in config.items():
+        if name in defaults and name not in ("task", "seed") and value != defaults[name]:
+            flag = f"--{name.replace('_', '-')}"
+            options.append(flag if isinstance(value, bool) else f"{flag} {value}")
+    return f"`python -m imitate_data.zoo.train --task {task} {' '.join(options)}`"
 
 
 def zoo_table() -> str:

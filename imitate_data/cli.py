@@ -20,25 +20,24 @@ def _disk_mb(dataset_id: str) -> float:
 
 def _recipe(args) -> tuple[Composition, compose.SplitRecipe, list[str]]:
     """The composition, its recipe and what keeps it from being ready, for zoo data or an import."""
-    sizes = DatasetSizes.parse(args.sizes)
     if args.source == "zoo":
         comp = parse_name(args.name)
-        return comp, compose.recipe(comp, sizes), compose.status(comp, sizes)
+        return comp, compose.recipe(comp, args.sizes), compose.status(comp, args.sizes)
     comp, _ = importers.composition(args.name, args.source)
-    recipe = importers.imported_recipe(args.name, args.source, sizes)
+    recipe = importers.imported_recipe(args.name, args.source, args.sizes)
     return comp, recipe, compose.splits_status(recipe)
 
 
 def cmd_list(args) -> int:
     for name in list_datasets():
-        problems = compose.status(parse_name(name), DatasetSizes.parse(args.sizes))
+        problems = compose.status(parse_name(name), args.sizes)
         print(f"{name:32s} {'ready' if not problems else 'not built'}")
     imported = importers.imported_compositions()
     if imported:
         print("\nimported (--source):")
-    for source, name, sizes in imported:
-        ready = not compose.splits_status(importers.imported_recipe(name, source, sizes))
-        print(f"{name:32s} {'ready' if ready else 'incomplete'}  --source {source}  "
+    for source, sizes, recipe in imported:
+        ready = not compose.splits_status(recipe)
+        print(f"{recipe.name:32s} {'ready' if ready else 'incomplete'}  --source {source}  "
               f"({importers.namespace(source, sizes)})")
     return 0
 
@@ -46,7 +45,7 @@ def cmd_list(args) -> int:
 def cmd_build(args) -> int:
     for name in args.names:
         if args.source == "zoo":
-            build_dataset(name, DatasetSizes.parse(args.sizes), force=args.force, progress=not args.quiet)
+            build_dataset(name, args.sizes, force=args.force, progress=not args.quiet)
         else:
             _load(args, name)  # imports what is missing or changed
         print(f"{importers.composition(name, args.source)[0].name}: ready")
@@ -55,12 +54,11 @@ def cmd_build(args) -> int:
 
 def cmd_info(args) -> int:
     comp, recipe, problems = _recipe(args)
-    sizes = DatasetSizes.parse(args.sizes)
     info = {"name": comp.name, "source": args.source, "status": "ready" if not problems else problems,
             "minari_ids": recipe.split_ids,
             "sources": {"offline": recipe.offline_source, "expert": recipe.expert_source}}
     if not problems:
-        ds = load_splits(comp, sizes, recipe.split_ids)
+        ds = load_splits(comp, args.sizes, recipe.split_ids)
         meta = ds.metadata
         info.update({
             "offline_transitions": len(ds.offline), "offline_episodes": ds.offline.num_episodes,
@@ -82,8 +80,7 @@ def cmd_verify(args) -> int:
     from imitate_data.verify import verify
 
     comp, _ = importers.composition(args.name, args.source)
-    sizes = DatasetSizes.parse(args.sizes)
-    problems = verify(comp.name, sizes, progress=not args.quiet, source=args.source)
+    problems = verify(comp.name, args.sizes, progress=not args.quiet, source=args.source)
     if not problems:
         print(f"{comp.name}: OK (checksums, Minari integrity rules, caches)")
         return 0
@@ -91,9 +88,9 @@ def cmd_verify(args) -> int:
     for p in problems:
         print(f"  - {p}")
     if args.source == "zoo":
-        print(f"Rebuild with: {compose.rebuild_hint(comp.name, sizes)}")
+        print(f"Rebuild with: {compose.rebuild_hint(comp.name, args.sizes)}")
     else:
-        print(f"Import again: delete {storage.minari_root() / importers.namespace(args.source, sizes) / comp.task} "
+        print(f"Import again: delete {storage.minari_root() / importers.namespace(args.source, args.sizes) / comp.task} "
               f"and run `imitate-data build {comp.name} --source {args.source} ...` with the original data.")
     return 1
 
@@ -112,7 +109,7 @@ def parse_files(items: list[str] | None) -> dict[str, str] | None:
 
 
 def _load(args, name: str):
-    return load_dataset(name, progress=not args.quiet, sizes=DatasetSizes.parse(args.sizes), source=args.source,
+    return load_dataset(name, progress=not args.quiet, sizes=args.sizes, source=args.source,
                         files=parse_files(args.file), folder=args.d4rl_dir, download=args.download)
 
 
@@ -166,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
                        "offline_steps=5000,expert_trajectories=3 (its own Minari namespace)")
     args = parser.parse_args(argv)
     try:
+        args.sizes = DatasetSizes.parse(args.sizes)
         return args.func(args)
     except (ValueError, storage.DatasetError, FileNotFoundError) as e:
         print(f"imitate-data: error: {e}", file=sys.stderr)

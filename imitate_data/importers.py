@@ -523,20 +523,27 @@ def imported_recipe(name: str, source: str, sizes: DatasetSizes = DatasetSizes()
         raise DatasetError(f"{comp.name} has not been imported from {source} ({split_ids['offline']} is not in "
                            f"{storage.minari_root()}): import it with `imitate-data build {comp.name} --source "
                            f"{source} {how}` or load_dataset({comp.name!r}, source={source!r}, ...).")
-    recorded = storage.read_metadata(split_ids["offline"])["imitate_data"]["recipe"]
-    return compose.SplitRecipe(comp.name, recorded["offline_source"], recorded["expert_source"],
-                               recorded["expert_trajectories"], recorded["expert_split_steps"], split_ids)
+    return _recorded_recipe(comp.name, storage.read_metadata(split_ids["offline"])["imitate_data"], split_ids)
 
 
-def imported_compositions() -> list[tuple[str, str, DatasetSizes]]:
-    """(source, composition name, sizes) of every import in the Minari root."""
+def _recorded_recipe(name: str, recorded: dict, split_ids: dict[str, str]) -> compose.SplitRecipe:
+    recipe = recorded["recipe"]
+    return compose.SplitRecipe(name, recipe["offline_source"], recipe["expert_source"],
+                               recipe["expert_trajectories"], recipe["expert_split_steps"], split_ids)
+
+
+def imported_compositions() -> list[tuple[str, DatasetSizes, compose.SplitRecipe]]:
+    """(source, sizes, recipe) of every import in the Minari root, one metadata read each."""
     found = []
     root = storage.minari_root()
     for source in SOURCES:
         for offline in sorted(root.glob(f"{NAMESPACE}-{source}*/*/*/offline-v{VERSION}/data/metadata.json")):
             recorded = storage.read_metadata(offline.parent.parent.relative_to(root).as_posix()).get("imitate_data", {})
             if recorded.get("kind") == "split" and recorded.get("source") == source:
-                found.append((source, recorded["composition"], DatasetSizes(**recorded["sizes"])))
+                sizes = DatasetSizes(**recorded["sizes"])
+                comp, _ = composition(recorded["composition"], source)
+                split_ids = _split_ids(namespace(source, sizes), comp)
+                found.append((source, sizes, _recorded_recipe(comp.name, recorded, split_ids)))
     return found
 
 
