@@ -22,6 +22,8 @@ class BC(Algorithm):
     Config = BCConfig
     name = "bc"
     source = "expert"
+    fused = {"loss": "policy"}
+    batch_keys = ("observations", "actions")
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: BCConfig, total_steps: int):
         super().__init__(obs_dim, act_dim, cfg, total_steps)
@@ -30,11 +32,13 @@ class BC(Algorithm):
         self.modules = {"policy": self.policy, "optimizer": self.optimizer}
         self.batch_sizes = {self.source: cfg.batch_size}
 
-    def update(self, batch: dict) -> dict[str, torch.Tensor]:
+    def loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Negative log-likelihood of the data's actions (Eq. 44 with d* the data itself)."""
+        return weighted_log_likelihood_loss(self.policy, obs, actions, torch.ones(len(obs)))
+
+    def update(self, batch: dict) -> dict[str, torch.Tensor]:
         data = batch[self.source]
-        obs, actions = data["observations"], data["actions"]
-        loss = weighted_log_likelihood_loss(self.policy, obs, actions, torch.ones(len(obs)))
+        loss = self.loss(data["observations"], data["actions"])
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

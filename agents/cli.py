@@ -38,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
                         help="bf16 autocast of the updates (fast with AMX; see benchmarks/bench_agents.py)")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the algorithm's losses (bc, bc-all, iqlearn, smodice; see benchmarks/bench_agents.py)")
     parser.add_argument("--sizes", default=None, help="a non-canonical dataset variant (see imitate-data)")
     parser.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
                         help="algorithm option, e.g. --set beta=0.5 --set divergence=reverse_kl")
@@ -48,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out or Path("runs") / "agents" / f"{args.algorithm}-{dataset.name}-seed{args.seed}"
         history = train(args.algorithm, dataset, steps=args.steps, seed=args.seed, eval_every=args.eval_every,
                         eval_episodes=args.eval_episodes, out_dir=out, resume=args.resume,
-                        precision=args.precision, **_options(args.options))
+                        precision=args.precision, compile=args.compile, **_options(args.options))
     except (ValueError, DatasetError, FileNotFoundError) as e:
         print(f"imitate-train: error: {e}", file=sys.stderr)
         return 2

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from imitate_data import (AbsorbingState, ImitationDataset, StandardizeObservation, TorchTransitions,
+from imitate_data import (BATCH_KEYS, AbsorbingState, ImitationDataset, StandardizeObservation, TorchTransitions,
                           Transitions, add_absorbing_state)
 
 
@@ -38,12 +38,12 @@ class TrainingData:
             env = AbsorbingState(env)
         return env
 
-    def sample(self, sizes: dict[str, int], generator: torch.Generator) -> dict:
+    def sample(self, sizes: dict[str, int], generator: torch.Generator, keys: tuple[str, ...] = BATCH_KEYS) -> dict:
         batch = {}
         if sizes.get("expert"):
-            batch["expert"] = self.expert.sample(sizes["expert"], generator)
+            batch["expert"] = self.expert.sample(sizes["expert"], generator, keys)
         if sizes.get("offline"):
-            batch["offline"] = self.offline.sample(sizes["offline"], generator)
+            batch["offline"] = self.offline.sample(sizes["offline"], generator, keys)
         if sizes.get("initial"):  # d0 of the mixture: starts of expert and offline trajectories
             batch["initial"] = self.offline.sample_initial_observations(sizes["initial"], generator)
         if sizes.get("expert_initial"):

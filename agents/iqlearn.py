@@ -65,6 +65,7 @@ class IQLearnConfig:
 class IQLearn(Algorithm):
     Config = IQLearnConfig
     name = "iqlearn"
+    compiled = ("critic_loss", "actor_loss")
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: IQLearnConfig, total_steps: int):
         super().__init__(obs_dim, act_dim, cfg, total_steps)
@@ -106,6 +107,11 @@ class IQLearn(Algorithm):
         n = n_e if cfg.value_term == "value_expert" else len(obs)
         return loss + (self.soft_value(self.critic, obs[:n]) - v_next[:n]).mean()
 
+    def actor_loss(self, obs: torch.Tensor) -> torch.Tensor:
+        """SAC's actor loss ``E[tau log pi(a|s) - Q(s, a)]``, ``a ~ pi(.|s)`` reparameterised."""
+        action, log_pi = self.policy.sample(obs)
+        return (self.cfg.temperature * log_pi - self.critic(obs, action)[0]).mean()
+
     def update(self, batch: dict) -> dict[str, torch.Tensor]:
         expert = batch["expert"]
         loss_q = self.critic_loss(expert, batch.get("offline"))
@@ -113,9 +119,7 @@ class IQLearn(Algorithm):
         loss_q.backward()
         self.critic_opt.step()
 
-        obs = expert["observations"]
-        action, log_pi = self.policy.sample(obs)
-        loss_pi = (self.cfg.temperature * log_pi - self.critic(obs, action)[0]).mean()
+        loss_pi = self.actor_loss(expert["observations"])
         self.policy_opt.zero_grad(set_to_none=True)
         loss_pi.backward()
         self.policy_opt.step()

@@ -15,6 +15,7 @@ import dataclasses
 import difflib
 import os
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -22,8 +23,12 @@ from torch import nn
 from tqdm import tqdm
 
 from agents.data import TrainingData, prepare
+from imitate_data import BATCH_KEYS
 
 EVAL_SEED_BASE = 10_000
+# Random ops in compiled code draw from torch's generator, as eager ones do, so that a seed
+# gives the same samples with and without compile=True (inductor has its own RNG otherwise).
+COMPILE_OPTIONS = {"fallback_random": True}
 
 
 class Algorithm:
@@ -34,12 +39,19 @@ class Algorithm:
 
     Config: type
     name: str
+    # Loss methods (pure: no backward, no optimiser) that ``train(compile=True)`` hands to
+    # torch.compile: at batch 256 on one core the eager update is dominated by per-op overhead.
+    compiled: tuple[str, ...] = ()
+    # Loss methods that differentiate one module's parameters only (name -> attribute of that
+    # module): compiled with their backward as one graph, see ``fused_backward``.
+    fused: dict[str, str] = {}
 
     def __init__(self, obs_dim: int, act_dim: int, cfg, total_steps: int):
         self.cfg, self.total_steps = cfg, total_steps
         self.modules: dict[str, object] = {}
 
     batch_sizes: dict[str, int]
+    batch_keys: tuple[str, ...] = BATCH_KEYS  # the fields of the expert and offline batches it reads
 
     def update(self, batch: dict) -> dict[str, torch.Tensor]:
         raise NotImplementedError
@@ -53,6 +65,65 @@ class Algorithm:
     def load_state_dict(self, state: dict) -> None:
         for name, module in self.modules.items():
             module.load_state_dict(state[name])
+
+
+class _PrecomputedGradients(torch.autograd.Function):
+    """A loss value whose backward hands out gradients computed with it (by ``fused_backward``)."""
+
+    @staticmethod
+    def forward(ctx, value: torch.Tensor, grads: tuple[torch.Tensor, ...], *params: torch.Tensor) -> torch.Tensor:
+        ctx.grads = grads
+        return value.detach().clone()
+
+    @staticmethod
+    def backward(ctx, grad_output: torch.Tensor):
+        grads, ctx.grads = ctx.grads, None  # released, so that autograd can take them over uncopied
+        if grad_output.item() != 1.0:  # loss.backward() seeds 1: no multiplications then
+            grads = tuple(grad * grad_output for grad in grads)
+        return (None, None, *grads)
+
+
+class _LossModule(nn.Module):
+    """``loss`` as the forward of a module that holds ``module``: what torch.func.functional_call
+    needs to run ``loss`` with ``module``'s parameters swapped for the ones being differentiated."""
+
+    def __init__(self, module: nn.Module, loss: Callable[..., torch.Tensor]):
+        super().__init__()
+        self.module, self.loss = module, loss
+
+    def forward(self, *args: torch.Tensor) -> torch.Tensor:
+        return self.loss(*args)
+
+
+def fused_backward(module: nn.Module, loss: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
+    """``loss(*tensors)``, a scalar that depends on ``module``'s parameters and on no other
+    trainable ones, as one compiled graph of its forward and backward (torch.func's
+    ``grad_and_value`` through torch.compile). It returns the same value, and ``backward()`` on
+    it gives the parameters the gradients autograd would. No autograd graph is recorded on the
+    way: at batch 256 this saves about a fifth of a BC update here (benchmarks/bench_agents.py)."""
+    # Parameters keep their identity for the module's life (load_state_dict copies in place).
+    params = {name: p for name, p in module.named_parameters() if p.requires_grad}
+    holder = _LossModule(module, loss)
+
+    def loss_of(params: dict[str, torch.Tensor], *args: torch.Tensor) -> torch.Tensor:
+        return torch.func.functional_call(holder, {f"module.{name}": p for name, p in params.items()}, args)
+
+    value_and_grads = torch.compile(torch.func.grad_and_value(loss_of), options=COMPILE_OPTIONS)
+
+    def fused(*args: torch.Tensor) -> torch.Tensor:
+        grads, value = value_and_grads({name: p.detach() for name, p in params.items()}, *args)
+        return _PrecomputedGradients.apply(value, tuple(grads.values()), *params.values())
+
+    return fused
+
+
+def compile_losses(algorithm: Algorithm) -> None:
+    """Replace the algorithm's ``compiled`` loss methods by their torch.compile versions, and
+    its ``fused`` ones by ``fused_backward`` versions."""
+    for method in algorithm.compiled:
+        setattr(algorithm, method, torch.compile(getattr(algorithm, method), options=COMPILE_OPTIONS))
+    for method, module in algorithm.fused.items():
+        setattr(algorithm, method, fused_backward(getattr(algorithm, module), getattr(algorithm, method)))
 
 
 def make_config(algorithm: type[Algorithm], options: dict):
@@ -112,12 +183,16 @@ def _write_log(history: list[dict], path: Path) -> None:
 
 def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 5000,
           eval_episodes: int = 10, out_dir: str | Path | None = None, resume: bool = False,
-          progress: bool = True, device: str = "cpu", precision: str = "fp32", **options) -> list[dict]:
+          progress: bool = True, device: str = "cpu", precision: str = "fp32", compile: bool = False,
+          **options) -> list[dict]:
     """Train algorithm ``name`` on ``dataset`` (an ``ImitationDataset``); returns the history
     (one row per evaluation: step, return mean/std, normalized scores, last losses).
 
     ``precision="bf16"`` runs the updates' matmuls under bf16 autocast (AMX on recent x86
-    CPUs; see benchmarks/bench_agents.py); network outputs and losses stay float32."""
+    CPUs; see benchmarks/bench_agents.py); network outputs and losses stay float32. ``compile=True``
+    runs the algorithm's ``compiled`` loss methods through torch.compile (a few seconds of
+    compilation first; the results match eager ones up to float rounding, so a run resumes
+    only with the setting it started with)."""
     from agents import ALGORITHMS
     from imitate_data.storage import atomic_torch_save
 
@@ -145,16 +220,19 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
         if checkpoint is None or not checkpoint.exists():
             raise FileNotFoundError(f"resume=True but there is no checkpoint at {checkpoint}")
         state = torch.load(checkpoint, map_location=device, weights_only=True)
-        if (state["name"], state["config"], state["seed"], state["precision"]) != (
-                name, dataclasses.asdict(cfg), seed, precision):
+        if (state["name"], state["config"], state["seed"], state["precision"], state.get("compile", False)) != (
+                name, dataclasses.asdict(cfg), seed, precision, compile):
             raise ValueError(f"{checkpoint} is from another run ({state['name']}, seed {state['seed']}, "
-                             f"{state['precision']}, {state['config']}); not resuming it with these options.")
+                             f"{state['precision']}, compile={state.get('compile', False)}, {state['config']}); "
+                             f"not resuming it with these options.")
         algorithm.load_state_dict(state["algorithm"])
         generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         step, history = state["step"], state["history"]
     elif out is not None:
         out.mkdir(parents=True, exist_ok=True)
+    if compile:
+        compile_losses(algorithm)
 
     logs: dict[str, torch.Tensor] = {}
     bar = tqdm(total=steps, initial=step, desc=f"{name} on {dataset.name}", disable=not progress,
@@ -162,7 +240,7 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
     autocast = (torch.autocast(device.split(":")[0], dtype=torch.bfloat16) if precision == "bf16"
                 else contextlib.nullcontext())
     while step < steps:
-        batch = data.sample(algorithm.batch_sizes, generator)
+        batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
         with autocast:
             logs = algorithm.update(batch)
         step += 1
@@ -179,7 +257,7 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
                 _write_log(history, out / "log.csv")
                 _plot(history, out / "curve.png", f"{name} on {dataset.name} (seed {seed})")
                 atomic_torch_save({"name": name, "config": dataclasses.asdict(cfg), "seed": seed,
-                                   "precision": precision, "step": step,
+                                   "precision": precision, "compile": compile, "step": step,
                                    "algorithm": algorithm.state_dict(), "generator": generator.get_state(),
                                    "torch_rng": torch.get_rng_state(), "history": history}, checkpoint)
     bar.close()

@@ -61,6 +61,7 @@ class SMODICEConfig(DiscriminatorOptions):
 class SMODICE(DiscriminatorRewardAlgorithm):
     Config = SMODICEConfig
     name = "smodice"
+    compiled = ("losses",)
     log_keys = ("value_loss", "policy_loss", "entropy_coeff", "w_mean")
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: SMODICEConfig, total_steps: int):
@@ -129,8 +130,9 @@ class SMODICE(DiscriminatorRewardAlgorithm):
         loss_coeff = -(self.entropy["log_coeff"] * (log_pi.detach() + self.target_entropy)).mean()
         return loss_pi, loss_coeff
 
-    def agent_update(self, batch: dict, reward: torch.Tensor) -> dict[str, torch.Tensor]:
-        offline, initial = batch["offline"], batch["initial"]
+    def losses(self, offline: dict, initial: torch.Tensor, reward: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The value, policy and temperature losses of one update, and the weights ``w``."""
         obs, n0 = offline["observations"], len(initial)
         n = len(obs)
         v_all = self.value(torch.cat([initial, obs, offline["next_observations"]]))
@@ -138,9 +140,18 @@ class SMODICE(DiscriminatorRewardAlgorithm):
         loss_v = self.value_loss(v_all[:n0], e)
         w = self.weights_from_residual(e.detach())
         loss_pi, loss_coeff = self.policy_loss(obs, offline["actions"], w)
-        for loss, opt in ((loss_v, self.value_opt), (loss_pi, self.policy_opt), (loss_coeff, self.entropy_opt)):
+        return loss_v, loss_pi, loss_coeff, w
+
+    def agent_update(self, batch: dict, reward: torch.Tensor) -> dict[str, torch.Tensor]:
+        loss_v, loss_pi, loss_coeff, w = self.losses(batch["offline"], batch["initial"], reward)
+        optimizers = (self.value_opt, self.policy_opt, self.entropy_opt)
+        for opt in optimizers:
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+        # One backward for the three: each loss reaches only its own parameters (w, the
+        # coefficient in loss_pi and log pi in loss_coeff are detached), so the gradients are
+        # those of three separate backwards.
+        (loss_v + loss_pi + loss_coeff).backward()
+        for opt in optimizers:
             opt.step()
         return {"value_loss": loss_v.detach(), "policy_loss": loss_pi.detach(),
                 "entropy_coeff": self.entropy["log_coeff"].detach().exp(), "w_mean": w.mean()}

@@ -1,13 +1,15 @@
 """Updates/s of each algorithm at its default batch on one core: the package's loop (batches
-sampled on-device from TorchTransitions, bf16 autocast, fused Adam) against a plain eager
-reference written as CORL would (numpy batches converted per step, float32, torch's default
-Adam), same networks, same update code and batch.
+sampled on-device from TorchTransitions, bf16 autocast, fused Adam, the algorithm's
+``compiled`` losses through torch.compile, as ``train(precision="bf16", compile=True)``)
+against a plain eager reference written as CORL would (numpy batches converted per step,
+float32, torch's default Adam), same networks, same update code and batch.
 
     taskset -c 0 python benchmarks/bench_agents.py [--algorithms recoil bc] [--updates 40]
 
 Measured on a small hopper-random+expert variant built from a throwaway zoo in a temporary
-Minari root (the data's content does not change the cost of an update). Interleaved rounds,
-median reported; the ratio is ours / reference.
+Minari root (the data's content does not change the cost of an update). Interleaved rounds
+(reference, then ours); the rates are medians over rounds and the ratio is the median of the
+rounds' ours / reference, so that drifts of the machine's speed cancel within a round.
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ import torch
 
 from agents import ALGORITHMS
 from agents.data import prepare, transform
-from agents.loop import make_config
+from agents.loop import compile_losses, make_config
 
 
 def small_dataset():
@@ -42,13 +44,9 @@ def small_dataset():
 
 
 def ours(algorithm, data, updates: int, generator) -> float:
-    for module in algorithm.modules.values():
-        if isinstance(module, torch.optim.Adam):
-            for group in module.param_groups:
-                group["fused"] = True
     start = time.perf_counter()
     for _ in range(updates):
-        batch = data.sample(algorithm.batch_sizes, generator)
+        batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             algorithm.update(batch)
     return updates / (time.perf_counter() - start)
@@ -65,7 +63,6 @@ def as_corl(algorithm) -> None:
 def corl_reference(algorithm, expert, offline, updates: int, rng) -> float:
     """CORL style: sample numpy indices, build float32 tensors from numpy each step, fp32,
     unfused Adam."""
-    as_corl(algorithm)
     sources = {"expert": expert, "offline": offline}
     start = time.perf_counter()
     for _ in range(updates):
@@ -84,7 +81,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algorithms", nargs="*", default=list(ALGORITHMS))
     parser.add_argument("--updates", type=int, default=40)
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=9)
     args = parser.parse_args()
     torch.set_num_threads(1)
     dataset = small_dataset()
@@ -97,16 +94,18 @@ def main() -> None:
         data = prepare(dataset, *flags)
         expert, offline, _, _ = transform(dataset, *flags)  # the same splits, as numpy
         torch.manual_seed(0)
-        algorithm = cls(data.obs_dim, data.act_dim, cfg, 10 * args.updates)
+        reference_algorithm, algorithm = (cls(data.obs_dim, data.act_dim, cfg, 10 * args.updates) for _ in range(2))
+        as_corl(reference_algorithm)
+        compile_losses(algorithm)
         generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
+        ours(algorithm, data, 3, generator)  # compilation, not timed
         ref, fast = [], []
         for _ in range(args.rounds):
-            ref.append(corl_reference(algorithm, expert, offline, args.updates, rng))
+            ref.append(corl_reference(reference_algorithm, expert, offline, args.updates, rng))
             fast.append(ours(algorithm, data, args.updates, generator))
         batch = "+".join(f"{v}" for v in algorithm.batch_sizes.values())
-        ref_rate = statistics.median(ref)
-        print(f"{name:18s} {batch:>16s} {ref_rate:12.1f} {statistics.median(fast):8.1f} "
-              f"{statistics.median(fast) / ref_rate:6.2f}x")
+        ratio = statistics.median(f / r for f, r in zip(fast, ref))
+        print(f"{name:18s} {batch:>16s} {statistics.median(ref):12.1f} {statistics.median(fast):8.1f} {ratio:6.2f}x")
 
 
 if __name__ == "__main__":

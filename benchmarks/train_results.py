@@ -32,6 +32,7 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=5000)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    parser.add_argument("--compile", action="store_true", help="train(compile=True): the algorithms' compiled losses")
     args = parser.parse_args()
     torch.set_num_threads(1)
     dataset = load_dataset(args.dataset)
@@ -40,22 +41,25 @@ def main() -> None:
     curves: dict[str, list[list[dict]]] = {}
     for name in args.algorithms:
         for seed in args.seeds:
-            run = ROOT / "runs" / "agents" / f"{name}-{args.dataset}-seed{seed}-{args.steps}-{args.precision}"
+            run = (ROOT / "runs" / "agents" / f"{name}-{args.dataset}-seed{seed}-{args.steps}-{args.precision}"
+                   f"{'-compiled' if args.compile else ''}")
             resume = (run / "checkpoint.pt").exists()
             history = train(name, dataset, steps=args.steps, seed=seed, eval_every=args.eval_every,
-                            eval_episodes=args.eval_episodes, out_dir=run, resume=resume, precision=args.precision)
+                            eval_episodes=args.eval_episodes, out_dir=run, resume=resume, precision=args.precision,
+                            compile=args.compile)
             curves.setdefault(name, []).append(history)
     lines = [f"# {args.dataset}: {args.steps} gradient steps, seeds {args.seeds}, {args.precision}", "",
              f"Command: `python benchmarks/train_results.py --dataset {args.dataset} --algorithms "
              f"{' '.join(args.algorithms)} --seeds {' '.join(map(str, args.seeds))} --steps {args.steps} "
-             f"--eval-every {args.eval_every} --eval-episodes {args.eval_episodes} --precision {args.precision}`", "",
+             f"--eval-every {args.eval_every} --eval-episodes {args.eval_episodes} --precision {args.precision}"
+             f"{' --compile' if args.compile else ''}`", "",
              "| algorithm | normalized score (ours) | D4RL-normalized | per seed |", "|---|---|---|---|"]
     for name, runs in curves.items():
         final = np.array([h[-1]["normalized_score"] for h in runs])
         d4rl = np.array([h[-1]["d4rl_normalized_score"] for h in runs])
         lines.append(f"| {name} | {final.mean():.1f} ± {final.std():.1f} | {d4rl.mean():.1f} ± {d4rl.std():.1f} | "
                      f"{', '.join(f'{x:.1f}' for x in final)} |")
-    stem = f"{args.dataset}-{args.steps}-{args.precision}"
+    stem = f"{args.dataset}-{args.steps}-{args.precision}{'-compiled' if args.compile else ''}"
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     (out / f"{stem}.json").write_text(json.dumps(curves, indent=1))
     print("\n".join(lines))

@@ -9,11 +9,11 @@ from imitate_data.dataset import ImitationDataset, build_dataset, load_dataset
 from imitate_data.importers import EnvironmentUnavailable, robotics_datasets
 from imitate_data.registry import DatasetSizes, list_datasets
 from imitate_data.storage import DatasetError
-from imitate_data.transitions import TorchTransitions, Transitions
+from imitate_data.transitions import BATCH_KEYS, TorchTransitions, Transitions
 from imitate_data.wrappers import AbsorbingState, NormalizedScore, StandardizeObservation, add_absorbing_state
 
 __all__ = [
-    "AbsorbingState", "DatasetError", "DatasetSizes", "EnvironmentUnavailable", "ImitationDataset", "NormalizedScore",
+    "BATCH_KEYS", "AbsorbingState", "DatasetError", "DatasetSizes", "EnvironmentUnavailable", "ImitationDataset", "NormalizedScore",
     "StandardizeObservation", "TorchTransitions", "Transitions", "add_absorbing_state", "build_dataset",
     "list_datasets", "load_dataset", "robotics_datasets",
 ]

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 BATCH_KEYS = ("observations", "actions", "next_observations", "rewards", "terminals", "timeouts")
+FLOAT_KEYS = ("observations", "actions", "next_observations", "rewards")  # packed in rows, in this order
 
 
 @dataclass(frozen=True)
@@ -87,8 +88,14 @@ class Transitions:
         return Transitions(**copies)
 
     def to_torch(self, device: str | torch.device = "cpu") -> TorchTransitions:
-        return TorchTransitions(**{f.name: torch.as_tensor(np.array(getattr(self, f.name)), device=device)
-                                   for f in fields(self)})
+        tensors = {f.name: torch.as_tensor(np.array(getattr(self, f.name)), device=device) for f in fields(self)
+                   if f.name not in FLOAT_KEYS}
+        rows = torch.as_tensor(np.concatenate([np.asarray(self.observations), np.asarray(self.actions),
+                                               np.asarray(self.next_observations),
+                                               np.asarray(self.rewards)[:, None]], axis=1), device=device)
+        d, a = self.observations.shape[1], self.actions.shape[1]
+        return TorchTransitions(observations=rows[:, :d], actions=rows[:, d:d + a],
+                                next_observations=rows[:, d + a:-1], rewards=rows[:, -1], rows=rows, **tensors)
 
     def as_d4rl(self, drop_timeouts: bool = False) -> dict[str, np.ndarray]:
         """The dict of ``d4rl.qlearning_dataset``. D4RL dropped timeout transitions because its
@@ -107,7 +114,11 @@ class Transitions:
 
 @dataclass(frozen=True)
 class TorchTransitions:
-    """``Transitions`` as tensors on one device, sampled there without a host round trip."""
+    """``Transitions`` as tensors on one device, sampled there without a host round trip.
+
+    The four float fields are views of one row-major block ``rows`` [observations | actions |
+    next_observations | rewards], so that a batch costs one gather (one cache miss per sampled
+    transition on a million-transition split) instead of four."""
 
     observations: torch.Tensor
     actions: torch.Tensor
@@ -118,13 +129,26 @@ class TorchTransitions:
     is_expert: torch.Tensor
     episode_starts: torch.Tensor
     initial_observations: torch.Tensor
+    rows: torch.Tensor
 
     def __len__(self) -> int:
         return len(self.rewards)
 
-    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        idx = torch.randint(0, len(self), (batch_size,), generator=generator, device=self.rewards.device)
-        return {key: getattr(self, key)[idx] for key in BATCH_KEYS}
+    def sample(self, batch_size: int, generator: torch.Generator | None = None,
+               keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, torch.Tensor]:
+        """``batch_size`` transitions drawn uniformly with replacement; only ``keys`` are gathered."""
+        idx = torch.randint(0, len(self), (batch_size,), generator=generator, device=self.rows.device)
+        batch = {}
+        if any(key in FLOAT_KEYS for key in keys):
+            rows = self.rows.index_select(0, idx)  # index_select: half the overhead of rows[idx] at 256 rows
+            d, a = self.observations.shape[1], self.actions.shape[1]
+            columns = {"observations": slice(0, d), "actions": slice(d, d + a),
+                       "next_observations": slice(d + a, 2 * d + a), "rewards": -1}
+            batch = {key: rows[:, columns[key]] for key in keys if key in FLOAT_KEYS}
+        for key in ("terminals", "timeouts"):
+            if key in keys:
+                batch[key] = getattr(self, key).index_select(0, idx)
+        return batch
 
     def sample_initial_observations(self, batch_size: int, generator: torch.Generator | None = None) -> torch.Tensor:
         n = len(self.initial_observations)

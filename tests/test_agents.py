@@ -9,6 +9,8 @@ import torch
 
 from agents import ALGORITHMS, train
 from agents.cli import main as train_cli
+from agents.loop import fused_backward
+from agents.networks import GaussianPolicy
 from agents.recoil import recoil_extraction_weights
 from conftest import SMALL
 
@@ -66,6 +68,34 @@ def test_resume_reproduces_the_uninterrupted_curve(name, small_dataset, tmp_path
     resumed = train(name, small_dataset, out_dir=tmp_path / "split", resume=True, **kwargs)
     assert resumed == whole
     assert (tmp_path / "split" / "log.csv").exists() and (tmp_path / "split" / "curve.png").exists()
+
+
+def test_fused_backward_gives_autograds_gradients():
+    policy = GaussianPolicy(11, 3)
+    obs, actions = torch.randn(256, 11), torch.rand(256, 3) * 1.8 - 0.9
+    loss = lambda o, a: -policy.log_prob(o, a).mean()
+    expected_loss = loss(obs, actions)
+    expected = torch.autograd.grad(expected_loss, list(policy.parameters()))
+    fused_loss = fused_backward(policy, loss)(obs, actions)
+    assert fused_loss.item() == pytest.approx(expected_loss.item(), rel=1e-5)
+    (2.0 * fused_loss).backward()  # the seed's scale reaches the gradients
+    for p, g in zip(policy.parameters(), expected):
+        torch.testing.assert_close(p.grad, 2.0 * g, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["bc", "iqlearn", "smodice"])
+def test_compiled_losses_follow_the_eager_run(name, small_dataset, tmp_path):
+    """compile=True changes float rounding only; a run resumes only with its own setting."""
+    assert ALGORITHMS[name].compiled or ALGORITHMS[name].fused
+    kwargs = dict(steps=40, eval_every=20, eval_episodes=1, progress=False, seed=1, **FAST[name])
+    eager = train(name, small_dataset, **kwargs)
+    compiled = train(name, small_dataset, compile=True, out_dir=tmp_path, **kwargs)
+    for row_e, row_c in zip(eager, compiled):
+        for key in row_e:
+            if key.endswith("loss"):
+                assert row_c[key] == pytest.approx(row_e[key], rel=1e-4, abs=1e-6), key
+    with pytest.raises(ValueError, match="compile=True"):
+        train(name, small_dataset, resume=True, out_dir=tmp_path, **kwargs)
 
 
 def test_same_seed_same_curve_other_seed_other_curve(small_dataset):

@@ -16,6 +16,7 @@ from conftest import SMALL
 from imitate_data import DatasetError, DatasetSizes, list_datasets, load_dataset
 from imitate_data import compose, storage
 from imitate_data.registry import COMPOSITIONS, parse_name, source_id
+from imitate_data.transitions import BATCH_KEYS
 from imitate_data.verify import verify
 
 
@@ -163,6 +164,14 @@ def test_sample_as_d4rl_and_torch(small_dataset):
 
     tb = tt.sample(64, torch.Generator().manual_seed(0))
     assert tb["observations"].dtype == torch.float32 and tb["observations"].shape == (64, 11)
+    # the packed rows give back each field of the same transitions
+    idx = torch.randint(0, len(off), (64,), generator=torch.Generator().manual_seed(0)).numpy()
+    for key in BATCH_KEYS:
+        np.testing.assert_array_equal(tb[key].numpy(), np.asarray(getattr(off, key))[idx])
+    some = tt.sample(64, torch.Generator().manual_seed(0), keys=("actions", "terminals"))
+    assert set(some) == {"actions", "terminals"}
+    for key in some:
+        np.testing.assert_array_equal(some[key].numpy(), tb[key].numpy())
     assert tt.sample_initial_observations(8).shape == (8, 11)
 
 
