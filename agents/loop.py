@@ -100,7 +100,8 @@ def fused_backward(module: nn.Module, loss: Callable[..., torch.Tensor]) -> Call
     trainable ones, as one compiled graph of its forward and backward (torch.func's
     ``grad_and_value`` through torch.compile). It returns the same value, and ``backward()`` on
     it gives the parameters the gradients autograd would. No autograd graph is recorded on the
-    way: at batch 256 this saves about a fifth of a BC update here (benchmarks/bench_agents.py)."""
+    way: at batch 256 a BC update takes about a fifth less time than eager here, 5% less than with
+    torch.compile of the loss alone (benchmarks/bench_agents.py)."""
     # Parameters keep their identity for the module's life (load_state_dict copies in place).
     params = {name: p for name, p in module.named_parameters() if p.requires_grad}
     holder = _LossModule(module, loss)
@@ -190,9 +191,9 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
 
     ``precision="bf16"`` runs the updates' matmuls under bf16 autocast (AMX on recent x86
     CPUs; see benchmarks/bench_agents.py); network outputs and losses stay float32. ``compile=True``
-    runs the algorithm's ``compiled`` loss methods through torch.compile (a few seconds of
-    compilation first; the results match eager ones up to float rounding, so a run resumes
-    only with the setting it started with)."""
+    runs the algorithm's ``compiled`` loss methods through torch.compile and its ``fused`` ones
+    with their gradient as one graph (a few seconds of compilation first; the results match
+    eager ones up to float rounding, so a run resumes only with the setting it started with)."""
     from agents import ALGORITHMS
     from imitate_data.storage import atomic_torch_save
 
