@@ -100,8 +100,8 @@ def fused_backward(module: nn.Module, loss: Callable[..., torch.Tensor]) -> Call
     trainable ones, as one compiled graph of its forward and backward (torch.func's
     ``grad_and_value`` through torch.compile). It returns the same value, and ``backward()`` on
     it gives the parameters the gradients autograd would. No autograd graph is recorded on the
-    way: at batch 256 a BC update takes about a fifth less time than eager here, 5% less than with
-    torch.compile of the loss alone (benchmarks/bench_agents.py)."""
+    way: a BC update at batch 256 took about a fifth less time than eager on one core here, and
+    5% less than with torch.compile of the loss alone."""
     # Parameters keep their identity for the module's life (load_state_dict copies in place).
     params = {name: p for name, p in module.named_parameters() if p.requires_grad}
     holder = _LossModule(module, loss)
