@@ -21,6 +21,7 @@ import numpy as np
 from imitate_data import build_dataset, load_dataset, policies
 from imitate_data.registry import COMPOSITIONS, D4RL_REF_SCORES, TASKS, DatasetSizes
 from imitate_data.storage import dataset_path
+from imitate_data.zoo.ship import SHIP_MINIMUM
 from imitate_data.zoo.train import SACConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,19 +114,21 @@ def _train_command(task: str, config: dict) -> str:
 
 def zoo_table() -> str:
     manifest = policies.zoo_manifest()
-    rows = ["| task | expert return (deterministic) | expert (sampled) | medium (deterministic) | medium / expert | D4RL expert reference | expert / medium snapshot (env steps) | run length when shipped |",
-            "|---|---|---|---|---|---|---|---|"]
+    rows = ["| task | expert return (deterministic) | expert (sampled) | medium (deterministic) | medium / expert | D4RL expert reference | minimum to ship | expert / medium snapshot (env steps) | run length when shipped |",
+            "|---|---|---|---|---|---|---|---|---|"]
     commands, curves = [], []
     for task in TASKS:
         entry = manifest.get(task)
         if entry is None:
-            rows.append(f"| {task} | not trained yet | | | | {D4RL_REF_SCORES[task][1]} | | |")
+            rows.append(f"| {task} | not trained yet | | | | {D4RL_REF_SCORES[task][1]} | {SHIP_MINIMUM[task]:.0f} | | |")
             continue
         e, m = entry["expert"], entry["medium"]
+        shortfall = SHIP_MINIMUM[task] - e["return_deterministic"]["mean"]
+        minimum = f"{SHIP_MINIMUM[task]:.0f}" + (f" (short by {shortfall:.0f})" if shortfall > 0 else "")
         rows.append(f"| {task} | {e['return_deterministic']['mean']:.0f} ± {e['return_deterministic']['std']:.0f} | "
                     f"{e['return_sampled']['mean']:.0f} ± {e['return_sampled']['std']:.0f} | "
                     f"{m['return_deterministic']['mean']:.0f} ± {m['return_deterministic']['std']:.0f} | "
-                    f"{m['fraction_of_expert']:.2f} | {D4RL_REF_SCORES[task][1]} | {e['step']} / {m['step']} | "
+                    f"{m['fraction_of_expert']:.2f} | {D4RL_REF_SCORES[task][1]} | {minimum} | {e['step']} / {m['step']} | "
                     f"{entry['training']['env_steps_trained']} |")
         commands.append(f"- {task}: {_train_command(task, entry['training']['config'])}")
         if (ROOT / "results" / "zoo" / f"{task}.png").exists():

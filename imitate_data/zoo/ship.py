@@ -30,6 +30,9 @@ from imitate_data.storage import atomic_torch_save
 from imitate_data.zoo.train import SACConfig, default_run_dir
 
 MEDIUM_RANGE = (0.25, 0.45)
+# The zoo issue's minimum expert returns (deterministic, Gymnasium v5) within 1M env steps. A run
+# that ends below its minimum at 1M steps ships its best snapshot; datasets.md states the gap.
+SHIP_MINIMUM = {"hopper": 2500.0, "walker2d": 3800.0, "halfcheetah": 9000.0, "ant": 3500.0}
 
 
 def measure(state: dict, task: str, episodes: int, deterministic: bool) -> dict:
@@ -150,6 +153,10 @@ def main(argv: list[str] | None = None) -> None:
         run_dir = args.run_dir or default_run_dir(args.task, args.seed)
         entry = ship(args.task, run_dir, args.episodes, args.candidates)
         print(json.dumps(entry, indent=2))
+        expert_return = entry["expert"]["return_deterministic"]["mean"]
+        if expert_return < SHIP_MINIMUM[args.task]:
+            print(f"note: the expert's {expert_return:.0f} is below {args.task}'s minimum to ship "
+                  f"({SHIP_MINIMUM[args.task]:.0f}); keep training unless the run reached 1M steps.")
         args.results.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(run_dir / "log.csv", log_csv)
     plot_curve(log_csv, args.task, entry, args.results / f"{args.task}.png")
