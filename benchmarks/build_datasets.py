@@ -135,6 +135,8 @@ def zoo_table() -> str:
             curves.append(f"![SAC {task}](results/zoo/{task}.png)")
     return "\n".join(rows) + (
         "\n\nReturns measured by `python -m imitate_data.zoo.ship --task TASK --episodes 100 --candidates 3` "
+        "(ant: `--candidates 5`; the expert of its first try, chosen among the 3 best training evaluations, "
+        "measured 3443, below the minimum, and training went on) "
         "over 100 seeded episodes and recorded in `imitate_data/zoo/zoo.json`; ship also copies the run's "
         "evaluation log to `results/zoo/TASK-log.csv` and draws the curves below. Trained by:\n\n"
         + "\n".join(commands) + "\n\n" + "\n".join(curves))
