@@ -35,14 +35,14 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true", help="train(compile=True): the algorithms' compiled losses")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    compiled = "-compiled" if args.compile else ""  # compiled runs resume and report apart
     dataset = load_dataset(args.dataset)
     out = ROOT / "results" / "agents"
     out.mkdir(parents=True, exist_ok=True)
     curves: dict[str, list[list[dict]]] = {}
     for name in args.algorithms:
         for seed in args.seeds:
-            run = (ROOT / "runs" / "agents" / f"{name}-{args.dataset}-seed{seed}-{args.steps}-{args.precision}"
-                   f"{'-compiled' if args.compile else ''}")
+            run = ROOT / "runs" / "agents" / f"{name}-{args.dataset}-seed{seed}-{args.steps}-{args.precision}{compiled}"
             resume = (run / "checkpoint.pt").exists()
             history = train(name, dataset, steps=args.steps, seed=seed, eval_every=args.eval_every,
                             eval_episodes=args.eval_episodes, out_dir=run, resume=resume, precision=args.precision,
@@ -59,7 +59,7 @@ def main() -> None:
         d4rl = np.array([h[-1]["d4rl_normalized_score"] for h in runs])
         lines.append(f"| {name} | {final.mean():.1f} ± {final.std():.1f} | {d4rl.mean():.1f} ± {d4rl.std():.1f} | "
                      f"{', '.join(f'{x:.1f}' for x in final)} |")
-    stem = f"{args.dataset}-{args.steps}-{args.precision}{'-compiled' if args.compile else ''}"
+    stem = f"{args.dataset}-{args.steps}-{args.precision}{compiled}"
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     (out / f"{stem}.json").write_text(json.dumps(curves, indent=1))
     print("\n".join(lines))

@@ -11,6 +11,14 @@ BATCH_KEYS = ("observations", "actions", "next_observations", "rewards", "termin
 FLOAT_KEYS = ("observations", "actions", "next_observations", "rewards")  # packed in rows, in this order
 
 
+def split_rows(rows, obs_dim: int, act_dim: int) -> dict:
+    """The four float fields as views of a packed [observations | actions | next_observations |
+    rewards] block, numpy or torch."""
+    d, a = obs_dim, act_dim
+    return {"observations": rows[:, :d], "actions": rows[:, d:d + a], "next_observations": rows[:, d + a:-1],
+            "rewards": rows[:, -1]}
+
+
 @dataclass(frozen=True)
 class Transitions:
     """Flat transitions of one split (arrays may be memory-mapped from the cache, read-only).
@@ -68,23 +76,19 @@ class Transitions:
         block = self._float_block
         if block is None:
             return {key: getattr(self, key)[idx] for key in BATCH_KEYS}
-        rows = block[idx]
-        d, a = self.observations.shape[1], self.actions.shape[1]
-        return {"observations": rows[:, :d], "actions": rows[:, d:d + a], "next_observations": rows[:, d + a:-1],
-                "rewards": rows[:, -1], "terminals": self.terminals[idx], "timeouts": self.timeouts[idx]}
+        return {**split_rows(block[idx], self.observations.shape[1], self.actions.shape[1]),
+                "terminals": self.terminals[idx], "timeouts": self.timeouts[idx]}
 
     def sample_initial_observations(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         return self.initial_observations[rng.integers(0, self.num_episodes, batch_size)]
 
     def to_memory(self) -> Transitions:
         """A copy held in RAM (the cache is memory-mapped otherwise), packed like the cache."""
-        copies = {f.name: np.array(getattr(self, f.name)) for f in fields(self)}
         block = self._float_block
+        packed = () if block is None else FLOAT_KEYS
+        copies = {f.name: np.array(getattr(self, f.name)) for f in fields(self) if f.name not in packed}
         if block is not None:
-            block = np.array(block)
-            d, a = self.observations.shape[1], self.actions.shape[1]
-            copies.update(observations=block[:, :d], actions=block[:, d:d + a],
-                          next_observations=block[:, d + a:-1], rewards=block[:, -1])
+            copies.update(split_rows(np.array(block), self.observations.shape[1], self.actions.shape[1]))
         return Transitions(**copies)
 
     def to_torch(self, device: str | torch.device = "cpu") -> TorchTransitions:
@@ -93,9 +97,8 @@ class Transitions:
         rows = torch.as_tensor(np.concatenate([np.asarray(self.observations), np.asarray(self.actions),
                                                np.asarray(self.next_observations),
                                                np.asarray(self.rewards)[:, None]], axis=1), device=device)
-        d, a = self.observations.shape[1], self.actions.shape[1]
-        return TorchTransitions(observations=rows[:, :d], actions=rows[:, d:d + a],
-                                next_observations=rows[:, d + a:-1], rewards=rows[:, -1], rows=rows, **tensors)
+        return TorchTransitions(**split_rows(rows, self.observations.shape[1], self.actions.shape[1]), rows=rows,
+                                **tensors)
 
     def as_d4rl(self, drop_timeouts: bool = False) -> dict[str, np.ndarray]:
         """The dict of ``d4rl.qlearning_dataset``. D4RL dropped timeout transitions because its
@@ -141,10 +144,8 @@ class TorchTransitions:
         batch = {}
         if any(key in FLOAT_KEYS for key in keys):
             rows = self.rows.index_select(0, idx)  # index_select: half the overhead of rows[idx] at 256 rows
-            d, a = self.observations.shape[1], self.actions.shape[1]
-            columns = {"observations": slice(0, d), "actions": slice(d, d + a),
-                       "next_observations": slice(d + a, 2 * d + a), "rewards": -1}
-            batch = {key: rows[:, columns[key]] for key in keys if key in FLOAT_KEYS}
+            gathered = split_rows(rows, self.observations.shape[1], self.actions.shape[1])
+            batch = {key: gathered[key] for key in keys if key in FLOAT_KEYS}
         for key in ("terminals", "timeouts"):
             if key in keys:
                 batch[key] = getattr(self, key).index_select(0, idx)
