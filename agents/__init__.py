@@ -1,4 +1,5 @@
-"""Offline imitation algorithms on imitate-data datasets: ReCOIL (paper and released forms),
+"""Offline imitation algorithms on imitate-data datasets: ReCOIL (as released and run for Table 1;
+the literal Eq. 15 as an ablation),
 IV-Learn, the baselines SMODICE, ORIL, RCE and IQ-Learn, and behaviour cloning, all trained by
 one loop.
 
@@ -12,11 +13,11 @@ from agents.ivlearn import IVLearn
 from agents.loop import Algorithm, train
 from agents.oril import ORIL
 from agents.rce import RCE
-from agents.recoil import ReCOIL, ReCOILReleased
+from agents.recoil import ReCOIL, ReCOILEq15
 from agents.smodice import SMODICE
 
 ALGORITHMS: dict[str, type[Algorithm]] = {
-    cls.name: cls for cls in (ReCOIL, ReCOILReleased, IVLearn, SMODICE, ORIL, RCE, IQLearn, BC, BCAll)
+    cls.name: cls for cls in (ReCOIL, ReCOILEq15, IVLearn, SMODICE, ORIL, RCE, IQLearn, BC, BCAll)
 }
 
 __all__ = ["ALGORITHMS", "Algorithm", "train"]

@@ -9,11 +9,16 @@ a checkpoint taken in either phase resumes exactly.
 
 Differences from the released code, and why:
 
-* The released optimiser holds only ``Discriminator_SA.trunk``: the first layer
-  (``state_trunk``/``action_trunk``) stays at its random initialisation. That is an oversight
-  (the GAIL discriminator it was adapted from trains every layer), so every layer is trained.
-* State-action input is one MLP on ``concat(s, a)``; the released ``Discriminator_SA`` embeds
-  states and actions in separate 128-unit layers before the shared trunk.
+* Released ``run_oil_observations.py`` always builds ``Discriminator_SA`` and trains it on
+  observations only: ``--state`` is parsed with ``type=bool``, so every value given to it is
+  True, and ``expert_input`` holds observations whatever the flag (a state-action run would fail
+  on the layer sizes). The Table 1 runs of SMODICE and ORIL therefore used D(s): the default here
+  (``state_only=False`` gives D(s, a), one MLP on ``concat(s, a)``, an option the released code
+  does not reach).
+* Its optimiser holds only ``trunk``: the first layer (``state_trunk``, obs -> 256, tanh) stays at
+  its random initialisation. That is the default here too (``train_first_layer=False``, our first
+  ``nn.Linear``: the same shapes); ``train_first_layer=True`` trains every layer, as the GAIL
+  discriminator it was adapted from does.
 * Batches are drawn uniformly with replacement (the loop's sampler), not in shuffled epochs.
 * The reward is the logit itself; the released ``log sigma(d) - log(1 - sigma(d))`` is the
   same number but overflows to inf once ``sigma(d)`` rounds to 1.
@@ -34,7 +39,8 @@ from agents.networks import adam, mlp
 
 @dataclass
 class DiscriminatorOptions:
-    state_only: bool = True  # released --state True: D(s); False: D(s, a)
+    state_only: bool = True  # D(s), what the released runs used (module docstring); False: D(s, a)
+    train_first_layer: bool = False  # released: only the trunk after the first layer is trained
     disc_steps: int = 4000  # 1000 epochs x ceil(1000 expert transitions / 256 per batch)
     disc_batch_size: int = 256  # per source, as the released DataLoaders
     disc_lr: float = 3e-4
@@ -49,8 +55,11 @@ class Discriminator:
 
     def __init__(self, obs_dim: int, act_dim: int, opts: DiscriminatorOptions):
         self.opts = opts
-        self.net = mlp(obs_dim if opts.state_only else obs_dim + act_dim, 1, opts.disc_hidden, activation=nn.Tanh)
-        self.optimizer = adam(self.net.parameters(), lr=opts.disc_lr)
+        self.net = mlp(obs_dim if opts.state_only else obs_dim + act_dim, 1, opts.disc_hidden, activation=nn.Tanh,
+                       fp32_head=True)  # its logit is the reward, a log-ratio
+        if not opts.train_first_layer:
+            self.net[0].requires_grad_(False)  # stays at its random initialisation, as released
+        self.optimizer = adam([p for p in self.net.parameters() if p.requires_grad], lr=opts.disc_lr)
         self.steps = 0
         self.last_loss = torch.zeros(())
 
@@ -68,7 +77,7 @@ class Discriminator:
         return torch.cat([transitions["observations"], transitions["actions"]], -1)
 
     def logits(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x).squeeze(-1).float()
+        return self.net(x).squeeze(-1)
 
     def loss(self, expert_x: torch.Tensor, offline_x: torch.Tensor) -> torch.Tensor:
         """``BCE(D(x_E), 1) + BCE(D(x_O), 0) + lambda E[(||grad_x D(x_hat)||_2 - 1)^2]`` with

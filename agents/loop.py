@@ -45,6 +45,8 @@ class Algorithm:
     # Loss methods that differentiate one module's parameters only (name -> attribute of that
     # module): compiled with their backward as one graph, see ``fused_backward``.
     fused: dict[str, str] = {}
+    # Log keys drawn in the second panel of curve.png (value-learning health: Q and V scales, weights).
+    diagnostics: tuple[str, ...] = ()
 
     def __init__(self, obs_dim: int, act_dim: int, cfg, total_steps: int):
         self.cfg, self.total_steps = cfg, total_steps
@@ -52,6 +54,11 @@ class Algorithm:
 
     batch_sizes: dict[str, int]
     batch_keys: tuple[str, ...] = BATCH_KEYS  # the fields of the expert and offline batches it reads
+
+    @classmethod
+    def task_defaults(cls, task: str) -> dict:
+        """Config values for ``task`` that replace the dataclass defaults (before user options)."""
+        return {}
 
     def update(self, batch: dict) -> dict[str, torch.Tensor]:
         raise NotImplementedError
@@ -153,19 +160,29 @@ def evaluate(algorithm: Algorithm, data: TrainingData, dataset, episodes: int,
     return returns
 
 
-def _plot(history: list[dict], path: Path, title: str) -> None:
+def _plot(history: list[dict], path: Path, title: str, diagnostics: tuple[str, ...] = ()) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig, axes = plt.subplots(1, 2 if diagnostics else 1, figsize=(10 if diagnostics else 5, 3.2), squeeze=False)
     steps = [row["step"] for row in history]
+    ax = axes[0, 0]
     ax.plot(steps, [row["normalized_score"] for row in history], marker="o")
     ax.set_xlabel("gradient steps")
     ax.set_ylabel("normalized score")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
+    if diagnostics:  # last update's values at each evaluation; symlog: Q near 200, weights near 0
+        ax = axes[0, 1]
+        for key in diagnostics:
+            ax.plot(steps, [row[key] for row in history], marker=".", label=key)
+        ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_xlabel("gradient steps")
+        ax.set_title("value diagnostics (last batch)", fontsize=9)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=100)
@@ -208,7 +225,7 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
         raise ValueError(f"steps must be >= 0 (got {steps}), eval_every > 0 (got {eval_every}), "
                          f"eval_episodes >= 0 (got {eval_episodes}).")
     algorithm_cls = ALGORITHMS[name]
-    cfg = make_config(algorithm_cls, options)
+    cfg = make_config(algorithm_cls, {**algorithm_cls.task_defaults(dataset.composition.task), **options})
     torch.manual_seed(seed)
     data = prepare(dataset, getattr(cfg, "standardize", False), getattr(cfg, "absorbing", False), device)
     algorithm = algorithm_cls(data.obs_dim, data.act_dim, cfg, steps)
@@ -256,7 +273,7 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
             bar.set_postfix(score=f"{row['normalized_score']:.1f}")
             if out is not None:
                 _write_log(history, out / "log.csv")
-                _plot(history, out / "curve.png", f"{name} on {dataset.name} (seed {seed})")
+                _plot(history, out / "curve.png", f"{name} on {dataset.name} (seed {seed})", algorithm.diagnostics)
                 atomic_torch_save({"name": name, "config": dataclasses.asdict(cfg), "seed": seed,
                                    "precision": precision, "compile": compile, "step": step,
                                    "algorithm": algorithm.state_dict(), "generator": generator.get_state(),

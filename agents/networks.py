@@ -6,27 +6,36 @@ import math
 import torch
 from torch import nn
 
-from imitate_data.nn import TwinQ  # noqa: F401  (the twin critic shared with the zoo's SAC)
+from imitate_data.nn import FP32Linear, TwinQ, orthogonal_init  # noqa: F401  (shared with the zoo's SAC)
 
 ACTION_EPS = 1e-5  # actions are clipped to +-(1 - eps) before atanh / log-probabilities
 
 
-def mlp(in_dim: int, out_dim: int, hidden: int = 256, depth: int = 2, activation=nn.ReLU) -> nn.Sequential:
+def mlp(in_dim: int, out_dim: int, hidden: int = 256, depth: int = 2, activation=nn.ReLU,
+        fp32_head: bool = False, layernorm: bool = False) -> nn.Sequential:
+    """``depth`` hidden layers of ``hidden`` units. ``fp32_head``: the output layer computes in
+    float32 under bf16 autocast (for outputs that enter TD, dual or log-ratio losses).
+    ``layernorm``: LayerNorm before each activation (the released ReCOIL's V option)."""
     layers: list[nn.Module] = []
     for i in range(depth):
-        layers += [nn.Linear(in_dim if i == 0 else hidden, hidden), activation()]
-    layers.append(nn.Linear(hidden, out_dim))
+        layers.append(nn.Linear(in_dim if i == 0 else hidden, hidden))
+        if layernorm:
+            layers.append(nn.LayerNorm(hidden))
+        layers.append(activation())
+    layers.append((FP32Linear if fp32_head else nn.Linear)(hidden, out_dim))
     return nn.Sequential(*layers)
 
 
 class ValueNet(nn.Module):
-    def __init__(self, obs_dim: int, hidden: int = 256):
+    """``V(s)``, float32 out of a float32 output layer even under bf16 autocast: bf16's step is
+    1.0 near the values of 200 the released ReCOIL learns, larger than the TD errors it fits."""
+
+    def __init__(self, obs_dim: int, hidden: int = 256, layernorm: bool = False):
         super().__init__()
-        self.net = mlp(obs_dim, 1, hidden)
+        self.net = mlp(obs_dim, 1, hidden, fp32_head=True, layernorm=layernorm)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        # float32 out even under bf16 autocast: the dual losses need the precision.
-        return self.net(obs).squeeze(-1).float()
+        return self.net(obs).squeeze(-1)
 
 
 class GaussianPolicy(nn.Module):

@@ -6,8 +6,9 @@ The reward is the discriminator's logit ``log D / (1 - D)`` on the offline batch
 default, ``state_only=False`` for D(s, a)); the dataset's reward is never read. Defaults are the
 released ones: TD3+BC's constructor defaults, batch 512, the discriminator of
 ``agents.discriminator``, and SMODICE's data pipeline (standardised observations, absorbing
-states). The ReCOIL paper's Table 1 gave the baselines state-action expert data ("ORIL and RCE
-share the same state-action based discriminator as in SMODICE", Appendix C): ``state_only=False``.
+states). The defaults (D(s), first layer untrained) are what the released scripts run and what
+the results use; the ReCOIL paper's Appendix C says "ORIL and RCE share the same state-action
+based discriminator as in SMODICE": ``state_only=False`` is that option.
 Differences from the released code: those of ``agents.discriminator`` and
 ``agents.td3bc``; observations are standardised with ``std`` floored at 1e-3
 (``observation_stats``) where the released code divides by ``std + 1e-10``.

@@ -1,7 +1,17 @@
-"""ReCOIL-V as the paper states it (``recoil``) and as its authors released it (``recoil-released``)."""
+"""ReCOIL as its authors released it and as Table 1 ran it (``recoil``), and the paper's literal
+Eq. 15 (``recoil-eq15``, an ablation).
+
+Why the literal form is only an ablation: with zero reward, Eq. 15 is convex in V and its
+gradient at V = 0 is beta times the Bellman-flow residual of d^E, which is zero whenever the
+expert's visitation is reachable from d0 (it is a visitation of the expert's own policy). So
+V = 0 is optimal, the learned ratio is 1 everywhere and the extraction reduces to BC on the
+1000-transition expert split: ``recoil-eq15`` measured the level of ``bc`` (README), and
+``tests/test_tabular.py`` checks on exact tabular duals that V = 0 minimises Eq. 15 when d^E is
+reachable and does not when it is not. Table 1 came from the released method."""
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 
 import torch
@@ -9,7 +19,7 @@ import torch
 from agents.divergences import get_divergence
 from agents.ivlearn import DualV
 from agents.loop import Algorithm, weighted_log_likelihood_loss
-from agents.networks import GaussianPolicy, TwinQ, ValueNet, adam, polyak
+from agents.networks import GaussianPolicy, TwinQ, ValueNet, adam, orthogonal_init, polyak
 
 
 def recoil_extraction_weights(w_expert: torch.Tensor, w_offline: torch.Tensor, beta: float,
@@ -34,8 +44,173 @@ def recoil_extraction_weights(w_expert: torch.Tensor, w_offline: torch.Tensor, b
     return w_expert, offline.clamp(min=0.0) if clip_negative else offline
 
 
+# Per-task settings of ``recoil`` chosen by the authors' rule (``critic_diverged``) from critic-only
+# runs, never from evaluation returns: benchmarks/recoil_settings.py, evidence in
+# results/recoil_settings/. A user's ``--set temperature=...`` still overrides.
+TASK_SETTINGS: dict[str, dict] = {}
+
+TEMPERATURES = (2.5, 5.0, 10.0, 20.0)  # the released README's ladder: raise until Q stops diverging
+
+
+def critic_diverged(steps: list[int], q_max_abs: list[float], critic_loss: list[float],
+                    expert_q: float = 200.0, warmup: int = 20_000) -> str | None:
+    """The released README's rule ("raise the temperature until the Q functions stop diverging")
+    as a test on a critic run's records (one per interval). Diverged if: any max |Q| is not
+    finite; after ``warmup`` updates, a max |Q| exceeds 1.1 x the largest value a bounded Q can
+    take, ``expert_q`` = 2 / (1 - gamma); or the critic loss at the last record is over ten times
+    its value at the record nearest half-way (growth over the last half). The warm-up is the
+    time the fixed targets need to reach every state: about 1 / (1 - gamma) backups, each of
+    which the target twin follows over about 1 / tau updates (100 x 200 = 20k at the released
+    gamma and tau); Q overshoots on its way there. Returns the reason, or None while it holds."""
+    for step, q in zip(steps, q_max_abs):
+        if not math.isfinite(q) or (step >= warmup and q > 1.1 * expert_q):
+            return f"max |Q| = {q:.1f} > {1.1 * expert_q:.0f} at step {step}"
+    if len(steps) >= 2:
+        half = min(range(len(steps)), key=lambda i: abs(steps[i] - steps[-1] / 2))
+        if not critic_loss[-1] <= 10 * critic_loss[half]:
+            return (f"critic loss grew {critic_loss[-1] / critic_loss[half]:.1f}x from step {steps[half]} "
+                    f"to step {steps[-1]} ({critic_loss[half]:.3g} -> {critic_loss[-1]:.3g})")
+    return None
+
+
 @dataclass
 class ReCOILConfig:
+    temperature: float = 5.0  # the V loss temperature ("loss_temp"; 5.0 for hopper-random); per task: TASK_SETTINGS
+    layernorm: bool = False  # LayerNorm before each ReLU of V (released option; "walker and halfcheetah benefit")
+    orthogonal_init: bool = True  # released default_init: orthogonal, gain sqrt(2), zero bias, heads included
+    max_clip: float = 7.0
+    awr_temperature: float = 3.0  # exp(3 (Q - V)) policy weights, capped at 100
+    awr_max_weight: float = 100.0
+    expert_q: float = 200.0  # Q target of expert pairs, 2 / (1 - gamma)
+    reward_gap: float = 2.0  # mixture pairs: -2 + gamma mask V(s'); terminal: -200
+    gamma: float = 0.99
+    tau: float = 0.005
+    lr: float = 3e-4  # actor lr decays to 0 on a cosine schedule over the run
+    batch_size: int = 1024
+    hidden: int = 256
+
+
+class ReCOIL(Algorithm):
+    """ReCOIL as released by its authors (chufanchen/ReCOIL ``offline/``, facts section 4) and run
+    for the paper's Table 1. Per update: V, then actor, then Q, then Polyak. It differs from Eq. 15:
+    a twin Q with fixed targets (+200 on expert pairs, the LSIQ trick) stands in for the dual
+    variable, V is a Gumbel/linex regression onto min Q (reverse KL, semi-gradient), and the
+    policy is advantage-weighted BC on the mixture half. Output layers of V and Q compute in
+    float32 under bf16 autocast (``FP32Linear``). The per-task temperature and LayerNorm come
+    from ``TASK_SETTINGS``."""
+
+    Config = ReCOILConfig
+    name = "recoil"
+    compiled = ("target_q", "value_loss", "advantage_weights", "policy_loss", "critic_loss")
+    diagnostics = ("q_max_abs", "q_expert_mean", "q_offline_mean", "v_mean", "awr_weight_mean",
+                   "awr_weight_capped")
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: ReCOILConfig, total_steps: int):
+        super().__init__(obs_dim, act_dim, cfg, total_steps)
+        self.rkl = get_divergence("reverse_kl")
+        self.value = ValueNet(obs_dim, cfg.hidden, layernorm=cfg.layernorm)
+        self.critic = TwinQ(obs_dim, act_dim, cfg.hidden)
+        self.policy = GaussianPolicy(obs_dim, act_dim, cfg.hidden)
+        if cfg.orthogonal_init:
+            for module in (self.value, self.critic, self.policy):
+                orthogonal_init(module)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.value_opt = adam(self.value.parameters(), lr=cfg.lr)
+        self.critic_opt = adam(self.critic.parameters(), lr=cfg.lr)
+        self.policy_opt = adam(self.policy.parameters(), lr=cfg.lr)
+        self.policy_schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.policy_opt, max(total_steps, 1))
+        self.modules = {"value": self.value, "critic": self.critic, "critic_target": self.critic_target,
+                        "policy": self.policy, "value_opt": self.value_opt, "critic_opt": self.critic_opt,
+                        "policy_opt": self.policy_opt, "policy_schedule": self.policy_schedule}
+        self.batch_sizes = {"offline": cfg.batch_size, "expert": cfg.batch_size}
+
+    @classmethod
+    def task_defaults(cls, task: str) -> dict:
+        return dict(TASK_SETTINGS.get(task, {}))
+
+    @torch.no_grad()
+    def target_q(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``min`` of the target twin: what V regresses onto and the advantage is taken from."""
+        return self.critic_target(obs, actions).min(0).values
+
+    def value_loss(self, obs: torch.Tensor, q_target: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The released V loss, Eq. 62's semi-gradient dual-V with reverse KL (X-QL's Gumbel
+        regression, Lemma 6) onto min of the target Q: ``e^{-m} (e^z - z - 1)`` on the mixture
+        half, ``z = min((Q - V)/temp, 7)``, ``m = max(max z, -1)`` (stop-gradient). ``e^z - z - 1 =
+        f*(z + 1) - (z + 1)`` for reverse KL's ``f*(u) = e^{u-1}`` (Table 2). Returns the loss and V."""
+        cfg = self.cfg
+        v = self.value(obs)
+        z = ((q_target - v) / cfg.temperature).clamp(max=cfg.max_clip)
+        m = z.max().clamp(min=-1.0).detach()
+        return (torch.exp(-m) * (self.rkl.f_star(z + 1.0) - (z + 1.0)))[:n].mean(), v.detach()
+
+    @torch.no_grad()
+    def advantage_weights(self, states: torch.Tensor, q_target: torch.Tensor, n: int
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The updated V on ``states`` (current then next states, one pass) and the AWR weights
+        ``min(exp(3 (Q - V)), 100)`` of the mixture half."""
+        v_new = self.value(states)
+        weights = torch.exp(self.cfg.awr_temperature * (q_target[:n] - v_new[:n])).clamp(max=self.cfg.awr_max_weight)
+        return v_new, weights
+
+    def policy_loss(self, obs: torch.Tensor, actions: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """Advantage-weighted BC, ``-E[w log pi(a|s)]`` (Eq. 45's weighted BC with AWR's weights)."""
+        return weighted_log_likelihood_loss(self.policy, obs, actions, weights)
+
+    def critic_loss(self, obs: torch.Tensor, actions: torch.Tensor, v_next: torch.Tensor, terminals: torch.Tensor,
+                    n: int) -> torch.Tensor:
+        """The Q of ReCOIL-Q (Eq. 14) as released (``update_q``): fixed targets in place of the
+        reward, bounded as in LSIQ: expert pairs (rows ``n:``) -> 200, mixture pairs -> ``-2 + gamma V(s')``,
+        terminal mixture pairs -> ``-2 + gamma * -200``. Summed over the twin critics."""
+        cfg = self.cfg
+        q = self.critic(obs, actions)
+        mask = 1.0 - terminals.float()
+        target = -cfg.reward_gap + cfg.gamma * (mask * v_next + (1 - mask) * -cfg.expert_q)
+        return (0.5 * (q[:, n:] - cfg.expert_q) ** 2 + 0.5 * (q[:, :n] - target) ** 2).mean(1).sum()
+
+    def update(self, batch: dict, train_policy: bool = True) -> dict[str, torch.Tensor]:
+        """One released update: V, actor, Q, Polyak. ``train_policy=False`` skips the actor step:
+        V and Q never read the policy, so they follow a full run's trajectory
+        (``benchmarks/recoil_settings.py``)."""
+        mix, exp = batch["offline"], batch["expert"]
+        n = len(mix["observations"])
+        obs = torch.cat([mix["observations"], exp["observations"]])
+        actions = torch.cat([mix["actions"], exp["actions"]])
+        q_target = self.target_q(obs, actions)
+
+        loss_v, v = self.value_loss(obs, q_target, n)
+        self.value_opt.zero_grad(set_to_none=True)
+        loss_v.backward()
+        self.value_opt.step()
+
+        v_new, weights = self.advantage_weights(torch.cat([obs, mix["next_observations"]]), q_target, n)
+        v_next = v_new[2 * n:]
+        loss_pi = torch.zeros(())
+        if train_policy:
+            loss_pi = self.policy_loss(obs[:n], actions[:n], weights)
+            self.policy_opt.zero_grad(set_to_none=True)
+            loss_pi.backward()
+            self.policy_opt.step()
+            self.policy_schedule.step()
+
+        loss_q = self.critic_loss(obs, actions, v_next, mix["terminals"], n)
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss_q.backward()
+        self.critic_opt.step()
+        polyak(self.critic_target, self.critic, self.cfg.tau)
+        return {"value_loss": loss_v.detach(), "policy_loss": loss_pi.detach(), "critic_loss": loss_q.detach(),
+                # diagnostics on this batch (target Q; expert split = rows n:, mixture = :n)
+                "q_max_abs": q_target.abs().max(), "q_expert_mean": q_target[n:].mean(),
+                "q_offline_mean": q_target[:n].mean(), "v_mean": v[:n].mean(),
+                "awr_weight_mean": weights.mean(),
+                "awr_weight_capped": (weights >= self.cfg.awr_max_weight).float().mean()}
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.policy.act(obs)
+
+
+@dataclass
+class ReCOILEq15Config:
     divergence: str = "chi2"  # Table 3
     beta: float = 0.5  # mixture weight; equal expert and offline batches sample d_mix at 0.5
     alpha: float = 0.1  # temperature (Table 3)
@@ -50,13 +225,15 @@ class ReCOILConfig:
     absorbing: bool = False
 
 
-class ReCOIL(DualV):
-    """ReCOIL-V (Lemma 4, Eq. 15) with weighted-BC policy extraction (Appendix A.1.3, Method 1)."""
+class ReCOILEq15(DualV):
+    """ReCOIL-V exactly as Lemma 4 / Eq. 15 state it, with weighted-BC policy extraction
+    (Appendix A.1.3, Method 1). An ablation: with zero reward V = 0 is optimal whenever d^E is
+    reachable from d0 (module docstring), so this reduces to BC on the expert split."""
 
-    Config = ReCOILConfig
-    name = "recoil"
+    Config = ReCOILEq15Config
+    name = "recoil-eq15"
 
-    def __init__(self, obs_dim: int, act_dim: int, cfg: ReCOILConfig, total_steps: int):
+    def __init__(self, obs_dim: int, act_dim: int, cfg: ReCOILEq15Config, total_steps: int):
         super().__init__(obs_dim, act_dim, cfg, total_steps)
         self.batch_sizes = {"expert": cfg.batch_size, "offline": cfg.batch_size, "initial": cfg.batch_size}
 
@@ -95,83 +272,3 @@ class ReCOIL(DualV):
                 "w_expert": weights[:n_e].mean(), "w_offline": w[n_e:].mean()}
 
 
-@dataclass
-class ReCOILReleasedConfig:
-    temperature: float = 5.0  # the V loss temperature ("loss_temp"; 5.0 for hopper-random in their README)
-    max_clip: float = 7.0
-    awr_temperature: float = 3.0  # exp(3 (Q - V)) policy weights, capped at 100
-    expert_q: float = 200.0  # Q target of expert pairs, 2 / (1 - gamma)
-    reward_gap: float = 2.0  # mixture pairs: -2 + gamma mask V(s'); terminal: -200
-    gamma: float = 0.99
-    tau: float = 0.005
-    lr: float = 3e-4  # actor lr decays to 0 on a cosine schedule over the run
-    batch_size: int = 1024
-    hidden: int = 256
-
-
-class ReCOILReleased(Algorithm):
-    """The authors' released update (facts section 4): V, then actor, then Q, then Polyak.
-    Differs from Eq. 15: a twin Q with fixed targets (+200 on expert pairs, the LSIQ trick)
-    stands in for the dual variable, V is a Gumbel/linex regression onto min Q (reverse KL,
-    semi-gradient), and the policy is advantage-weighted BC on the mixture half."""
-
-    Config = ReCOILReleasedConfig
-    name = "recoil-released"
-
-    def __init__(self, obs_dim: int, act_dim: int, cfg: ReCOILReleasedConfig, total_steps: int):
-        super().__init__(obs_dim, act_dim, cfg, total_steps)
-        self.rkl = get_divergence("reverse_kl")
-        self.value, self.critic = ValueNet(obs_dim, cfg.hidden), TwinQ(obs_dim, act_dim, cfg.hidden)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.policy = GaussianPolicy(obs_dim, act_dim, cfg.hidden)
-        self.value_opt = adam(self.value.parameters(), lr=cfg.lr)
-        self.critic_opt = adam(self.critic.parameters(), lr=cfg.lr)
-        self.policy_opt = adam(self.policy.parameters(), lr=cfg.lr)
-        self.policy_schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.policy_opt, max(total_steps, 1))
-        self.modules = {"value": self.value, "critic": self.critic, "critic_target": self.critic_target,
-                        "policy": self.policy, "value_opt": self.value_opt, "critic_opt": self.critic_opt,
-                        "policy_opt": self.policy_opt, "policy_schedule": self.policy_schedule}
-        self.batch_sizes = {"offline": cfg.batch_size, "expert": cfg.batch_size}
-
-    def update(self, batch: dict) -> dict[str, torch.Tensor]:
-        cfg = self.cfg
-        mix, exp = batch["offline"], batch["expert"]
-        n = len(mix["observations"])
-        obs = torch.cat([mix["observations"], exp["observations"]])
-        actions = torch.cat([mix["actions"], exp["actions"]])
-        with torch.no_grad():
-            q_target = self.critic_target(obs, actions).min(0).values
-
-        # V: e^{-m} (e^z - z - 1), z = min((Q - V)/temp, 7), m = max(max z, -1), mixture half.
-        # e^z - z - 1 = f*(z + 1) - (z + 1) for reverse KL's f*(u) = e^{u-1} (Table 2).
-        v = self.value(obs)
-        z = ((q_target - v) / cfg.temperature).clamp(max=cfg.max_clip)
-        m = z.max().clamp(min=-1.0).detach()
-        loss_v = (torch.exp(-m) * (self.rkl.f_star(z + 1.0) - (z + 1.0)))[:n].mean()
-        self.value_opt.zero_grad(set_to_none=True)
-        loss_v.backward()
-        self.value_opt.step()
-
-        with torch.no_grad():
-            v_new = self.value(torch.cat([obs, torch.cat([mix["next_observations"], exp["next_observations"]])]))
-            v_s, v_next = v_new[: 2 * n], v_new[2 * n:]
-            weights = torch.exp(cfg.awr_temperature * (q_target - v_s)).clamp(max=100.0)
-        loss_pi = weighted_log_likelihood_loss(self.policy, obs[:n], actions[:n], weights[:n])
-        self.policy_opt.zero_grad(set_to_none=True)
-        loss_pi.backward()
-        self.policy_opt.step()
-        self.policy_schedule.step()
-
-        # Q: expert pairs -> 200; mixture pairs -> -2 + gamma V(s') (terminal: gamma * -200).
-        mask = 1.0 - mix["terminals"].float()
-        target = -cfg.reward_gap + cfg.gamma * (mask * v_next[:n] + (1 - mask) * -cfg.expert_q)
-        q = self.critic(obs, actions)
-        loss_q = (0.5 * (q[:, n:] - cfg.expert_q) ** 2 + 0.5 * (q[:, :n] - target) ** 2).mean(1).sum()
-        self.critic_opt.zero_grad(set_to_none=True)
-        loss_q.backward()
-        self.critic_opt.step()
-        polyak(self.critic_target, self.critic, cfg.tau)
-        return {"value_loss": loss_v.detach(), "policy_loss": loss_pi.detach(), "critic_loss": loss_q.detach()}
-
-    def act(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.policy.act(obs)

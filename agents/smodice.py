@@ -11,8 +11,10 @@
 Defaults are the released MuJoCo ones (``configs/oil_observations_default.py``): KL, batch 512
 offline + 512 initial states, Adam 3e-4 everywhere, V weight decay 1e-4, 256-256 networks,
 gamma 0.99, observations standardised by the mixture's mean/std and SMODICE's absorbing state.
-The ReCOIL paper gave SMODICE state-action expert data (Appendix C; its didactic study "modif[ies]
-SMODICE to incorporate state-action expert data"): ``state_only=False``.
+The discriminator is state-only and only its layers after the first are trained, as the released
+scripts run it (``agents.discriminator``): the results use these defaults. The ReCOIL paper says
+it gave SMODICE state-action expert data (its didactic study "modif[ies] SMODICE to incorporate
+state-action expert data"; Appendix C): ``state_only=False`` is that option.
 
 Differences from the released code, and why:
 

@@ -7,17 +7,47 @@ import torch
 from torch import nn
 
 
-class EnsembleLinear(nn.Module):
-    """``n`` independent linear layers applied in one batched matmul (the twin critics)."""
+class FP32Linear(nn.Linear):
+    """``nn.Linear`` that computes in float32 on float32 inputs even under autocast. For output
+    layers whose values enter TD, dual or log-ratio losses: a bf16 output keeps 8 significant
+    bits (a step of 1.0 near 200), and a ``.float()`` after it restores none of them."""
 
-    def __init__(self, n: int, in_features: int, out_features: int):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(x.device.type, enabled=False):
+            return nn.functional.linear(x.float(), self.weight, self.bias)
+
+
+class EnsembleLinear(nn.Module):
+    """``n`` independent linear layers applied in one batched matmul (the twin critics).
+    ``fp32``: compute in float32 under autocast, as ``FP32Linear``."""
+
+    def __init__(self, n: int, in_features: int, out_features: int, fp32: bool = False):
         super().__init__()
         bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default initialisation
         self.weight = nn.Parameter(torch.empty(n, in_features, out_features).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.empty(n, 1, out_features).uniform_(-bound, bound))
+        self.fp32 = fp32
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.fp32:
+            with torch.autocast(x.device.type, enabled=False):
+                return torch.baddbmm(self.bias, x.float(), self.weight)
         return torch.baddbmm(self.bias, x, self.weight)
+
+
+def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0)) -> nn.Module:
+    """Orthogonal weights of ``gain`` and zero biases on every dense layer of ``module`` (the
+    released ReCOIL/IQL ``default_init``; each member of an ``EnsembleLinear`` on its own)."""
+    with torch.no_grad():
+        for layer in module.modules():
+            if isinstance(layer, nn.Linear):
+                nn.init.orthogonal_(layer.weight, gain)
+                nn.init.zeros_(layer.bias)
+            elif isinstance(layer, EnsembleLinear):
+                for weight in layer.weight:
+                    nn.init.orthogonal_(weight, gain)
+                nn.init.zeros_(layer.bias)
+    return module
 
 
 class TwinQ(nn.Module):
@@ -27,10 +57,11 @@ class TwinQ(nn.Module):
         self.net = nn.Sequential(
             EnsembleLinear(n, obs_dim + act_dim, hidden), nn.ReLU(),
             EnsembleLinear(n, hidden, hidden), nn.ReLU(),
-            EnsembleLinear(n, hidden, 1),
+            EnsembleLinear(n, hidden, 1, fp32=True),
         )
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """``[n, batch]``, float32 even under bf16 autocast (the losses need the precision)."""
+        """``[n, batch]``, float32 from a float32 output layer even under bf16 autocast (the TD
+        losses need the precision; hidden layers may run in bf16)."""
         x = torch.cat([obs, act], -1).unsqueeze(0).expand(self.n, -1, -1)
-        return self.net(x).squeeze(-1).float()
+        return self.net(x).squeeze(-1)

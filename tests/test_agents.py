@@ -14,8 +14,8 @@ from agents.networks import GaussianPolicy
 from agents.recoil import recoil_extraction_weights
 from conftest import SMALL
 
-FAST = {"recoil": {"batch_size": 128, "policy_lr": 1e-3},
-        "recoil-released": {"batch_size": 128},
+FAST = {"recoil": {"batch_size": 128},
+        "recoil-eq15": {"batch_size": 128, "policy_lr": 1e-3},
         "ivlearn": {"batch_size": 128, "policy_lr": 1e-3},
         "smodice": {"batch_size": 64, "disc_batch_size": 64, "disc_steps": 45},  # resumes mid-pretraining
         "oril": {"batch_size": 64, "disc_batch_size": 64, "disc_steps": 15},
@@ -40,10 +40,10 @@ def test_bc_on_expert_data_reaches_expert_score(small_dataset, tmp_path):
     np.testing.assert_allclose(actions.mean(0), [0.0, 0.0, 0.6], atol=0.05)
 
 
-def test_recoil_beats_bc_all_on_a_mostly_random_mixture(small_dataset):
+def test_recoil_eq15_beats_bc_all_on_a_mostly_random_mixture(small_dataset):
     assert small_dataset.offline.is_expert.mean() < 0.25
     kwargs = dict(steps=1000, eval_every=1000, eval_episodes=5, progress=False)
-    recoil = train("recoil", small_dataset, **kwargs, **FAST["recoil"])[-1]["normalized_score"]
+    recoil = train("recoil-eq15", small_dataset, **kwargs, **FAST["recoil-eq15"])[-1]["normalized_score"]
     bc_all = train("bc-all", small_dataset, **kwargs, lr=1e-3)[-1]["normalized_score"]
     assert recoil > bc_all + 30, (recoil, bc_all)  # measured: recoil 55-86, bc-all 2-14 over seeds
 
@@ -83,7 +83,7 @@ def test_fused_backward_gives_autograds_gradients():
         torch.testing.assert_close(p.grad, 2.0 * g, rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["bc", "iqlearn", "smodice"])
+@pytest.mark.parametrize("name", ["bc", "iqlearn", "smodice", "recoil"])
 def test_compiled_losses_follow_the_eager_run(name, small_dataset, tmp_path):
     """compile=True changes float rounding only; a run resumes only with its own setting."""
     assert ALGORITHMS[name].compiled or ALGORITHMS[name].fused
@@ -115,7 +115,7 @@ def test_bad_options_fail_clearly(small_dataset):
     with pytest.raises(ValueError, match="has no expert split"):
         train("recoil", no_expert, steps=10)
     with pytest.raises(ValueError, match="unknown f-divergence .kl-ish.; known: forward_kl"):
-        train("recoil", small_dataset, steps=1, divergence="kl-ish")
+        train("recoil-eq15", small_dataset, steps=1, divergence="kl-ish")
 
 
 def test_extraction_weights_match_the_tabular_rule():

@@ -269,3 +269,20 @@ def test_figure_command_writes_all_outputs(tmp_path):
             "errors.md"} <= names
     table = (tmp_path / "errors.md").read_text()
     assert "| Figure 5: 2-timestep MDP" in table and "| Pearson chi^2 |" in table
+
+
+@pytest.mark.parametrize("achievable", [True, False])
+def test_v_zero_minimises_eq15_exactly_when_the_expert_is_reachable(setting, achievable):
+    """Why ``recoil-eq15`` is only an ablation: with zero reward Eq. 15 is convex and its gradient
+    at V = 0 is beta times the flow residual of d^E, zero when d^E is a visitation from d0. Then
+    V = 0 is optimal and the ratio is 1 everywhere (BC on the expert data); otherwise it is not."""
+    mdp, replay, beta = setting["mdp"], setting["replay"], 0.5
+    expert = visitation(mdp if achievable else setting["other_start"], setting["expert_policy"])
+    objective = dual.recoil_v(mdp, expert, replay, beta, "chi2")
+    best = dual.solve_dual(objective)
+    at_zero = objective.value(np.zeros(mdp.n_states))
+    if achievable:
+        assert abs(at_zero - best.value) < GAP
+        np.testing.assert_allclose(objective.ratio(np.zeros(mdp.n_states)), 1.0)
+    else:
+        assert at_zero > best.value + 1e-3

@@ -1,0 +1,191 @@
+"""Per-task settings of ``recoil`` by the authors' rule, from critic-only runs (no policy, no evaluation).
+
+    python benchmarks/recoil_settings.py --tasks hopper halfcheetah walker2d ant [--steps 100000]
+
+The released README's rule: raise the V loss temperature through 2.5, 5, 10, 20 until the Q
+functions stop diverging. V and Q never read the policy, so ``ReCOIL.update(train_policy=False)``
+follows the V/Q trajectory of a full run, and no evaluation return is ever looked at. For each
+task (on ``<task>-random+expert``, seed 0) settings are tried in the order layernorm off, then
+on (only where no temperature passes without it), temperatures ascending; a setting stops at
+the first record where ``agents.recoil.critic_diverged`` fails, and the first that holds for
+``--steps`` updates is the task's choice. Records every ``--record-every`` updates: the mean
+critic loss over the interval and the largest max |Q| of the target twin on any batch in it.
+
+Each setting is a resumable unit (checkpoint under runs/recoil_settings/, result JSON under
+results/recoil_settings/<task>/): rerunning the command continues where it stopped. Writes
+results/recoil_settings/table.md and one figure per task; the chosen settings are to be copied
+into ``agents.recoil.TASK_SETTINGS`` (the table prints them in that form).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from agents.data import prepare
+from agents.loop import compile_losses
+from agents.recoil import TEMPERATURES, ReCOIL, critic_diverged
+from imitate_data import load_dataset
+from imitate_data.storage import atomic_torch_save
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "results" / "recoil_settings"
+RUNS = ROOT / "runs" / "recoil_settings"
+
+
+def setting_name(temperature: float, layernorm: bool) -> str:
+    return f"temp{temperature:g}-ln{int(layernorm)}"
+
+
+def run_setting(task: str, temperature: float, layernorm: bool, steps: int, record_every: int,
+                precision: str, seed: int = 0) -> dict:
+    """Critic-only updates until the rule fails or ``steps``; resumable. Returns the result."""
+    name = setting_name(temperature, layernorm)
+    result_path = RESULTS / task / f"{name}.json"
+    if result_path.exists():
+        return json.loads(result_path.read_text())
+    dataset = load_dataset(f"{task}-random+expert")
+    cfg = ReCOIL.Config(temperature=temperature, layernorm=layernorm)
+    torch.manual_seed(seed)
+    data = prepare(dataset, False, False, "cpu")
+    agent = ReCOIL(data.obs_dim, data.act_dim, cfg, steps)
+    compile_losses(agent)  # as train(compile=True), the setting of the Table 1 runs
+    generator = torch.Generator().manual_seed(seed)
+    records = {"step": [], "critic_loss": [], "q_max_abs": [], "value_loss": [], "v_mean": [], "q_expert_mean": []}
+    step = 0
+    checkpoint = RUNS / task / name / "checkpoint.pt"
+    if checkpoint.exists():
+        state = torch.load(checkpoint, weights_only=True)
+        agent.load_state_dict(state["algorithm"])
+        generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        step, records = state["step"], state["records"]
+    checkpoint.parent.mkdir(parents=True, exist_ok=True)
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+    warmup = round(1 / ((1 - cfg.gamma) * cfg.tau))
+    reason = critic_diverged(records["step"], records["q_max_abs"], records["critic_loss"], cfg.expert_q, warmup)
+    bar = tqdm(total=steps, initial=step, desc=f"{task} {name}", dynamic_ncols=True)
+    while step < steps and reason is None:
+        sums = {k: 0.0 for k in ("critic_loss", "value_loss", "v_mean", "q_expert_mean")}
+        q_max = 0.0
+        for i in range(record_every):
+            batch = data.sample(agent.batch_sizes, generator, agent.batch_keys)
+            with autocast:
+                logs = agent.update(batch, train_policy=False)
+            for k in sums:
+                sums[k] += float(logs[k])
+            q = float(logs["q_max_abs"])
+            q_max = q if not q <= q_max else q_max  # a NaN, once seen, stays
+        step += record_every
+        bar.update(record_every)
+        records["step"].append(step)
+        records["q_max_abs"].append(q_max)
+        for k, total in sums.items():
+            records[k].append(total / record_every)
+        reason = critic_diverged(records["step"], records["q_max_abs"], records["critic_loss"], cfg.expert_q, warmup)
+        bar.set_postfix(q_max=f"{q_max:.0f}", loss=f"{records['critic_loss'][-1]:.3g}")
+        atomic_torch_save({"algorithm": agent.state_dict(), "generator": generator.get_state(),
+                           "torch_rng": torch.get_rng_state(), "step": step, "records": records}, checkpoint)
+    bar.close()
+    result = {"task": task, "dataset": dataset.name, "temperature": temperature, "layernorm": layernorm,
+              "seed": seed, "precision": precision, "steps": steps, "record_every": record_every,
+              "passed": reason is None, "reason": reason, "records": records}
+    result_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = result_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, result_path)
+    return result
+
+
+def choose(task: str, steps: int, record_every: int, precision: str,
+           run: bool = True) -> tuple[dict | None, list[dict]]:
+    """The task's settings in the rule's order up to the first that passes; ``run=False`` only
+    reads finished results (and stops at the first missing one)."""
+    tried = []
+    for layernorm in (False, True):
+        for temperature in TEMPERATURES:
+            path = RESULTS / task / f"{setting_name(temperature, layernorm)}.json"
+            if not run and not path.exists():
+                return None, tried
+            result = run_setting(task, temperature, layernorm, steps, record_every, precision)
+            tried.append(result)
+            if result["passed"]:
+                return result, tried
+    return None, tried
+
+
+def plot(task: str, tried: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_q, ax_loss) = plt.subplots(1, 2, figsize=(10, 3.2))
+    for r in tried:
+        label = f"{setting_name(r['temperature'], r['layernorm'])}{'' if r['passed'] else ' (diverged)'}"
+        ax_q.plot(r["records"]["step"], r["records"]["q_max_abs"], marker=".", label=label)
+        ax_loss.plot(r["records"]["step"], r["records"]["critic_loss"], marker=".", label=label)
+    ax_q.axhline(1.1 * ReCOIL.Config.expert_q, color="k", ls="--", lw=0.8)
+    ax_q.set_yscale("symlog", linthresh=10)
+    ax_loss.set_yscale("log")
+    for ax, title in ((ax_q, "max |Q| of the target twin"), (ax_loss, "critic loss")):
+        ax.set_xlabel("critic updates")
+        ax.set_title(f"{task}-random+expert: {title}", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(RESULTS / f"{task}.png", dpi=100)
+    plt.close(fig)
+
+
+def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], command: str) -> None:
+    lines = ["# recoil: per-task settings by the divergence rule (critic-only runs)", "",
+             f"Command: `{command}`", "",
+             "Rule (`agents.recoil.critic_diverged`): max |Q| of the target twin stays finite, and below 1.1 x 200 "
+             "after the warm-up of 1 / ((1 - gamma) tau) = 20k updates, and the critic loss does not grow tenfold "
+             "over the last half. Settings tried in order (layernorm off "
+             "first, temperatures 2.5, 5, 10, 20); each stops at the first record that fails. No policy is "
+             "trained and no return is evaluated.", "",
+             "| task | setting | outcome | critic updates | final critic loss | max max-abs-Q |", "|---|---|---|---|---|---|"]
+    for task, results in tried.items():
+        for r in results:
+            rec = r["records"]
+            lines.append(f"| {task} | {setting_name(r['temperature'], r['layernorm'])} | "
+                         f"{'passed' if r['passed'] else r['reason']} | {rec['step'][-1] if rec['step'] else 0} | "
+                         f"{rec['critic_loss'][-1]:.3g} | {max(rec['q_max_abs']):.1f} |")
+    lines += ["", "Chosen (`agents.recoil.TASK_SETTINGS`):", "", "```python"]
+    lines += [f"{task!r}: {{'temperature': {r['temperature']}, 'layernorm': {r['layernorm']}}},"
+              if r else f"# {task}: no setting passed" for task, r in chosen.items()]
+    lines += ["```", ""] + [f"![{task}]({task}.png)" for task in tried]
+    (RESULTS / "table.md").write_text("\n".join(lines) + "\n")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["hopper", "halfcheetah", "walker2d", "ant"])
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--record-every", type=int, default=5000)
+    parser.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    chosen, tried = {}, {}
+    for task in args.tasks:
+        chosen[task], tried[task] = choose(task, args.steps, args.record_every, args.precision)
+        plot(task, tried[task])
+    # The table covers every task with results on disk, so runs of one task per core share it.
+    for task_dir in sorted(p for p in RESULTS.iterdir() if p.is_dir()):
+        if task_dir.name not in tried:
+            chosen[task_dir.name], tried[task_dir.name] = choose(task_dir.name, args.steps, args.record_every,
+                                                                 args.precision, run=False)
+    write_table(chosen, tried, "python benchmarks/recoil_settings.py --tasks " + " ".join(tried)
+                + f" --steps {args.steps} --record-every {args.record_every} --precision {args.precision}")
+    print((RESULTS / "table.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,104 @@
+"""ReCOIL as released: fp32 value heads under bf16, released initialisation and options, the
+divergence rule of the per-task settings, and the diagnostics it logs."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from agents import train
+from agents.discriminator import Discriminator, DiscriminatorOptions
+from agents.networks import TwinQ, ValueNet
+from agents.recoil import TASK_SETTINGS, ReCOIL, critic_diverged
+
+
+def _shift_output_bias(module: torch.nn.Module, value: float) -> None:
+    with torch.no_grad():
+        list(module.parameters())[-1].fill_(value)
+
+
+@pytest.mark.parametrize("make", [lambda: ValueNet(11), lambda: TwinQ(11, 3)])
+def test_value_heads_resolve_a_thousandth_near_200_under_bf16(make):
+    """bf16's step near 200 is 1.0; the float32 output layer keeps changes of 1e-3."""
+    net = make()
+    obs, act = torch.randn(64, 11), torch.rand(64, 3) * 2 - 1
+    run = (lambda: net(obs)) if isinstance(net, ValueNet) else (lambda: net(obs, act))
+    _shift_output_bias(net, 200.0)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        before = run()
+        _shift_output_bias(net, 200.001)
+        after = run()
+    assert before.dtype == torch.float32 and before.abs().mean() > 100
+    torch.testing.assert_close(after - before, torch.full_like(before, 1e-3), rtol=0, atol=1e-4)
+
+
+def test_discriminator_logits_are_float32_and_its_first_layer_stays_as_released():
+    disc = Discriminator(11, 3, DiscriminatorOptions())
+    first, last = disc.net[0].weight.clone(), disc.net[-1].weight.clone()
+    x_e, x_o = torch.randn(32, 11) + 1.0, torch.randn(32, 11)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert disc.logits(x_e).dtype == torch.float32
+        for _ in range(3):
+            disc.update({"expert": {"observations": x_e}, "offline": {"observations": x_o}})
+    assert torch.equal(disc.net[0].weight, first)  # released: the optimiser holds the trunk only
+    assert not torch.equal(disc.net[-1].weight, last)
+    trained = Discriminator(11, 3, DiscriminatorOptions(train_first_layer=True))
+    before = trained.net[0].weight.clone()
+    trained.update({"expert": {"observations": x_e}, "offline": {"observations": x_o}})
+    assert not torch.equal(trained.net[0].weight, before)
+
+
+def test_released_initialisation_and_layernorm():
+    agent = ReCOIL(11, 3, ReCOIL.Config(layernorm=True), total_steps=10)
+    dense = [m for net in (agent.value, agent.policy) for m in net.modules() if isinstance(m, torch.nn.Linear)]
+    assert len(dense) == 6
+    weights = [layer.weight for layer in dense] + list(agent.critic.net[0].weight)  # critic: [in, out] per twin
+    for w in weights:  # orthogonal with gain sqrt(2): W W^T = 2 I on the smaller side
+        w = w if w.shape[0] <= w.shape[1] else w.T
+        torch.testing.assert_close(w @ w.T, 2.0 * torch.eye(len(w)), atol=1e-4, rtol=0)
+    assert not any(layer.bias.any() for layer in dense) and not agent.critic.net[0].bias.any()
+    kinds = [type(m).__name__ for m in agent.value.net]
+    assert kinds == ["Linear", "LayerNorm", "ReLU", "Linear", "LayerNorm", "ReLU", "FP32Linear"]
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in agent.policy.modules())  # V only
+    assert torch.equal(agent.critic_target.net[0].weight, agent.critic.net[0].weight)
+
+
+def test_divergence_rule():
+    steps = [10_000, 20_000, 30_000, 40_000]
+    assert critic_diverged(steps, [150, 180, 199, 210], [50, 40, 45, 60]) is None
+    assert critic_diverged(steps, [600, 180, 199, 210], [50, 40, 45, 60]) is None  # overshoot in the warm-up
+    assert "max |Q|" in critic_diverged(steps, [150, 180, 230, 210], [50, 40, 45, 60])
+    assert "max |Q|" in critic_diverged(steps, [150, math.nan, 190, 190], [50, 40, 45, 60])
+    assert "max |Q|" in critic_diverged(steps, [math.inf, 180, 190, 190], [50, 40, 45, 60])
+    assert "grew" in critic_diverged(steps, [150, 180, 199, 210], [50, 40, 45, 450])  # 10x over 20k..40k
+    assert critic_diverged(steps, [150, 180, 199, 210], [5000, 400, 45, 60]) is None  # falling is fine
+
+
+def test_task_settings_apply_and_user_options_win(small_dataset, monkeypatch):
+    monkeypatch.setitem(TASK_SETTINGS, small_dataset.composition.task, {"temperature": 10.0, "layernorm": True})
+    kwargs = dict(steps=2, eval_every=2, eval_episodes=1, progress=False, batch_size=32)
+    seen = []
+    original = ReCOIL.__init__
+
+    def spy(self, obs_dim, act_dim, cfg, total_steps):
+        seen.append(cfg)
+        original(self, obs_dim, act_dim, cfg, total_steps)
+
+    monkeypatch.setattr(ReCOIL, "__init__", spy)
+    train("recoil", small_dataset, **kwargs)
+    train("recoil", small_dataset, temperature=2.5, **kwargs)
+    assert (seen[0].temperature, seen[0].layernorm) == (10.0, True)
+    assert (seen[1].temperature, seen[1].layernorm) == (2.5, True)
+
+
+def test_diagnostics_are_logged_and_drawn(small_dataset, tmp_path):
+    history = train("recoil", small_dataset, steps=20, eval_every=10, eval_episodes=1, progress=False,
+                    batch_size=64, out_dir=tmp_path, precision="bf16")
+    row = history[-1]
+    for key in ReCOIL.diagnostics:
+        assert math.isfinite(row[key]), key
+    assert 0.0 <= row["awr_weight_capped"] <= 1.0 and row["q_max_abs"] >= abs(row["q_offline_mean"])
+    from PIL import Image
+
+    assert Image.open(tmp_path / "curve.png").size[0] >= 900  # the second panel is there
