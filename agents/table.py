@@ -1,0 +1,177 @@
+"""The results table of a sweep: whatever ``results/runs/**.json`` holds, aggregated over seeds
+into Markdown and a figure, with the paper's Table 1 beside (``agents/paper_table1.json``).
+
+Reads JSON only (no Ray, no checkpoints), so it runs anywhere the results are, e.g. after
+``git pull`` of results made on a cluster."""
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from imitate_data import list_datasets
+
+PAPER_TABLE = Path(__file__).with_name("paper_table1.json")
+SCALES = {"d4rl": "d4rl_normalized_score", "ours": "normalized_score"}
+
+
+def paper_scores() -> tuple[dict[tuple[str, str], tuple[float, float]], str]:
+    """{(algorithm, dataset): (mean, std)} of the paper's Table 1 (D4RL scale), and its citation."""
+    table = json.loads(PAPER_TABLE.read_text())
+    scores = {(table["algorithms"][column], dataset): tuple(value)
+              for dataset, row in table["scores"].items() for column, value in row.items()}
+    return scores, table["source"]
+
+
+def load_results(root: Path) -> list[dict]:
+    return [json.loads(path.read_text()) for path in sorted(Path(root).glob("*/*/*.json"))]
+
+
+def label(result: dict) -> str:
+    """The table's column for a result: the algorithm, with its precision when not the default."""
+    extra = [result["precision"]] if result["precision"] != "fp32" else []
+    extra += ["compiled"] if result.get("compile") else []
+    return result["algorithm"] + (f" ({', '.join(extra)})" if extra else "")
+
+
+def final_score(result: dict, scale: str) -> float:
+    """The final evaluation's score where the run made one, else the last periodic evaluation's."""
+    final = result["final_evaluation"] or result["last_evaluation"]
+    return final[SCALES[scale]]
+
+
+def last_three(result: dict, scale: str) -> float:
+    return float(np.mean([row[SCALES[scale]] for row in result["evaluations"][-3:]]))
+
+
+def _mean_std(values: list[float], digits: int = 1) -> str:
+    return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
+
+
+def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datasets: list[str] | None):
+    results = [r for r in results if r["steps"] == steps]
+    paper, _ = paper_scores()
+    cells: dict[tuple[str, str], list[dict]] = {}
+    for result in sorted(results, key=lambda r: r["seed"]):
+        cells.setdefault((label(result), result.get("dataset_key", result["dataset"])), []).append(result)
+    paper_algorithms = list(dict.fromkeys(a for a, _ in paper))
+    found = sorted({a for a, _ in cells} - set(paper_algorithms))
+    columns = algorithms or paper_algorithms + found
+    rows = datasets or list_datasets() + sorted({d for _, d in cells} - set(list_datasets()))
+    return cells, columns, rows, paper
+
+
+def markdown(results: list[dict], steps: int, algorithms: list[str] | None = None,
+             datasets: list[str] | None = None, command: str | None = None) -> str:
+    cells, columns, rows, paper = _cells(results, steps, algorithms, datasets)
+    _, source = paper_scores()
+    used = [r for group in cells.values() for r in group]
+    finals = sorted({r["final_episodes"] for r in used})
+    protocol = sorted({(r["eval_every"], r["eval_episodes"]) for r in used})
+    lines = [f"# Results at {steps} gradient steps", ""]
+    if command:
+        lines += [f"`{command}`", ""]
+    lines += [
+        f"{len(used)} runs. Scores are normalized returns on D4RL's reference scores (\"D4RL\", the paper's "
+        "scale) and on this package's measured reference scores (\"ours\"). \"final\": the final evaluation "
+        f"after the last step over {' or '.join(map(str, finals)) or '?'} seeded episodes (a run made without "
+        "one counts its last periodic evaluation); periodic evaluations every "
+        f"{', '.join(f'{e} steps over {k} episodes' for e, k in protocol) or '?'}. mean ± std over seeds "
+        "(std with ddof 0), n = seeds. [paper]: " + source + " The paper's data are D4RL's; ours are "
+        "Gymnasium v5 data from this package's policy zoo, so the comparison is indicative. "
+        "\"missing\": no result yet.", "",
+        "## Final score, D4RL scale, [paper]", "",
+        "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for dataset in rows:
+        row = []
+        for algorithm in columns:
+            group = cells.get((algorithm, dataset))
+            text = (f"{_mean_std([final_score(r, 'd4rl') for r in group])} (n={len(group)})" if group
+                    else "missing")
+            if (algorithm, dataset) in paper:
+                text += " [{:.2f} ± {:.2f}]".format(*paper[(algorithm, dataset)])
+            row.append(text)
+        lines.append(f"| {dataset} | " + " | ".join(row) + " |")
+    lines += ["", "## Every cell with results", "",
+              "| dataset | algorithm | n | final, D4RL | final, ours | per seed (D4RL) | last 3 evaluations, D4RL "
+              "| last 3 evaluations, ours | paper (D4RL) |", "|---" * 9 + "|"]
+    for dataset in rows:
+        for algorithm in columns:
+            group = cells.get((algorithm, dataset))
+            p = "{:.2f} ± {:.2f}".format(*paper[(algorithm, dataset)]) if (algorithm, dataset) in paper else ""
+            if not group:
+                continue  # marked missing above
+            seeds = ", ".join(f"{final_score(r, 'd4rl'):.1f} (seed {r['seed']})" for r in group)
+            lines.append(f"| {dataset} | {algorithm} | {len(group)} | {_mean_std([final_score(r, 'd4rl') for r in group])} "
+                         f"| {_mean_std([final_score(r, 'ours') for r in group])} | {seeds} "
+                         f"| {_mean_std([last_three(r, 'd4rl') for r in group])} "
+                         f"| {_mean_std([last_three(r, 'ours') for r in group])} | {p} |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(results: list[dict], steps: int, path: Path, algorithms: list[str] | None = None,
+           datasets: list[str] | None = None) -> None:
+    """One panel per dataset: each algorithm's mean curve over seeds (D4RL scale) with its
+    min-max band, and the paper's score as a dashed line of the same colour."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cells, columns, rows, paper = _cells(results, steps, algorithms, datasets)
+    colours = {a: plt.get_cmap("tab10")(i % 10) for i, a in enumerate(columns)}
+    ncols = min(3, len(rows))
+    nrows = math.ceil(len(rows) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 2.9 * nrows), squeeze=False)
+    for ax, dataset in zip(axes.flat, rows):
+        for algorithm in columns:
+            group = cells.get((algorithm, dataset))
+            if group:
+                curves = [[row["d4rl_normalized_score"] for row in r["evaluations"]] for r in group]
+                x = [row["step"] for row in group[0]["evaluations"]]
+                if all(len(c) == len(x) for c in curves):
+                    scores = np.array(curves)
+                    ax.plot(x, scores.mean(0), marker="o", ms=3, color=colours[algorithm],
+                            label=f"{algorithm} (n={len(group)})")
+                    ax.fill_between(x, scores.min(0), scores.max(0), color=colours[algorithm], alpha=0.2)
+            if (algorithm, dataset) in paper:
+                ax.axhline(paper[(algorithm, dataset)][0], color=colours[algorithm], ls="--", lw=1)
+        if not any(cells.get((a, dataset)) for a in columns):
+            ax.text(0.5, 0.5, "no results", ha="center", va="center", transform=ax.transAxes, color="grey")
+        ax.set_title(dataset, fontsize=9)
+        ax.set_xlim(0, steps)
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=7)
+    for ax in axes.flat[len(rows):]:
+        ax.axis("off")
+    handles = [plt.Line2D([], [], color=colours[a], marker="o", ms=3, label=a) for a in columns]
+    handles.append(plt.Line2D([], [], color="grey", ls="--", label="paper, Table 1"))
+    fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), 7), fontsize=8)
+    fig.supxlabel("gradient steps", fontsize=9)
+    fig.supylabel("normalized score (D4RL scale)", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def write_table(results_root: Path, out: Path, steps: int | None = None, algorithms: list[str] | None = None,
+                datasets: list[str] | None = None) -> tuple[Path, Path]:
+    """``out``.md and ``out``.png from the results under ``results_root`` at ``steps`` gradient
+    steps (default: the largest step count found)."""
+    results = load_results(results_root)
+    if steps is None:
+        if not results:
+            raise FileNotFoundError(f"no results under {results_root}: run imitate-sweep run first, or give --steps")
+        steps = max(r["steps"] for r in results)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    md, png = out.with_name(out.name + ".md"), out.with_name(out.name + ".png")
+    command = f"imitate-sweep table --steps {steps} --results {results_root} --out {out}"
+    md.write_text(markdown(results, steps, algorithms, datasets, command))
+    figure(results, steps, png, algorithms, datasets)
+    return md, png
