@@ -1,0 +1,520 @@
+"""Sweeps: many (algorithm, dataset, seed) runs, each one Ray task, from one machine to a cluster.
+
+    imitate-sweep run --algorithms recoil smodice oril rce --datasets all --seeds 0 1 2 --steps 100000
+    imitate-sweep status [--steps 100000]
+    imitate-sweep table [--steps 100000] [--out results/table1]
+
+A run is the resumable unit: ``execute(run)`` trains with ``agents.loop.train`` in the run's
+folder (``runs/sweep/<algorithm>/<dataset>/seed<k>-<steps>[-<precision>]/``: checkpoint, log,
+curve), resuming from its checkpoint if there is one, then evaluates the final policy over
+``final_episodes`` seeded episodes and returns the result. The driver writes that result to
+``results/runs/<algorithm>/<dataset>/seed<k>-<steps>[-<precision>].json`` (small, meant to be
+committed); a run whose JSON exists is skipped. A task whose worker dies (killed, node lost) is
+retried by Ray and resumes from the checkpoint, so its result is the one of an uninterrupted run.
+
+Ray is an optional extra (``pip install -e ".[sweep]"``): only ``run`` needs it.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import difflib
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from imitate_data import DatasetError, DatasetSizes, list_datasets, load_dataset
+
+RUNS_ROOT = Path("runs") / "sweep"  # checkpoints and logs: not committed (runs/ is gitignored)
+RESULTS_ROOT = Path("results") / "runs"  # one JSON per finished run: committed
+# The final evaluation's episodes are seeded apart from the periodic ones (10_000 + k), so that
+# its 50 episodes are not the last evaluation's 10 plus 40 more.
+FINAL_SEED_BASE = 20_000
+SWEEP_EXTRA = 'pip install -e ".[sweep]"'
+_STEM = re.compile(r"seed(?P<seed>\d+)-(?P<steps>\d+)(?P<suffix>(-[a-z0-9]+)*)")
+
+
+@dataclass
+class Run:
+    """One (algorithm, dataset, seed) run of a sweep: what it trains, how it is evaluated, where
+    it lives. Everything but the two roots is its identity, recorded in its folder and result."""
+
+    algorithm: str
+    dataset: str
+    seed: int
+    steps: int
+    eval_every: int = 10_000  # the Table 1 protocol: every 10k steps over 10 episodes,
+    eval_episodes: int = 10
+    final_episodes: int = 50  # and a final evaluation over 50 seeded episodes
+    precision: str = "fp32"
+    compile: bool = False
+    options: dict = field(default_factory=dict)  # --set key=value, passed to the algorithm's Config
+    sizes: DatasetSizes = DatasetSizes()
+    runs_root: Path = RUNS_ROOT
+    results_root: Path = RESULTS_ROOT
+
+    @property
+    def dataset_key(self) -> str:
+        """The dataset's folder name: a non-canonical size (a test or benchmark variant) gets its
+        namespace appended, so that it can never pass for the protocol's dataset in a table."""
+        return self.dataset if self.sizes.is_canonical else f"{self.dataset}@{self.sizes.namespace}"
+
+    @property
+    def stem(self) -> str:
+        # fp32 is the default and keeps the short name; other settings name themselves, so that
+        # fp32, bf16 and compiled runs never overwrite each other's checkpoints or results.
+        return (f"seed{self.seed}-{self.steps}" + ("" if self.precision == "fp32" else f"-{self.precision}")
+                + ("-compiled" if self.compile else ""))
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.runs_root) / self.algorithm / self.dataset_key / self.stem
+
+    @property
+    def result_path(self) -> Path:
+        return Path(self.results_root) / self.algorithm / self.dataset_key / f"{self.stem}.json"
+
+    @property
+    def label(self) -> str:
+        return f"{self.algorithm} {self.dataset_key} {self.stem}"
+
+    def spec(self) -> dict:
+        """The identity of the run as JSON values (what a resumed or skipped run must match)."""
+        spec = {"algorithm": self.algorithm, "dataset": self.dataset, "seed": self.seed, "steps": self.steps,
+                "eval_every": self.eval_every, "eval_episodes": self.eval_episodes,
+                "final_episodes": self.final_episodes, "precision": self.precision, "compile": self.compile,
+                "options": self.options,
+                "sizes": None if self.sizes.is_canonical else dataclasses.asdict(self.sizes)}
+        return json.loads(json.dumps(spec))  # tuples -> lists, as they read back from a file
+
+
+def write_json(obj, path: Path) -> None:
+    """Atomic: a temporary file in the same folder, then os.replace (never a half-written file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, prefix=f".{path.name}.", suffix=".tmp",
+                                     delete=False) as f:
+        json.dump(obj, f, indent=1)
+        f.write("\n")
+    os.replace(f.name, path)
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def conflict(run: Run) -> str | None:
+    """Why ``run`` cannot reuse its result file or run folder (made with other settings), or None."""
+    for path, recorded in ((run.result_path, _read_json(run.result_path)),
+                           (run.run_dir / "run.json", _read_json(run.run_dir / "run.json"))):
+        if recorded is None:
+            continue
+        spec = run.spec()
+        differ = [f"{k}={recorded.get(k)!r} there, {v!r} here" for k, v in spec.items() if recorded.get(k) != v]
+        if differ:
+            return (f"{path} was made with other settings ({'; '.join(differ)}): move it away or pass "
+                    f"other --results/--runs folders.")
+    return None
+
+
+def _git_commit() -> tuple[str | None, bool | None]:
+    """The commit of the code that runs (None where the package is not in a git checkout, e.g. a
+    cluster node with an installed wheel or no git), and whether the checkout differs from it (ignored files aside)."""
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=10)
+        if commit.returncode != 0:
+            return None, None
+        status = subprocess.run(["git", "-C", str(here), "status", "--porcelain"],
+                                capture_output=True, text=True, timeout=10)
+        return commit.stdout.strip(), bool(status.stdout.strip()) if status.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None, None
+
+
+def _package_version() -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("imitate-data")
+    except PackageNotFoundError:
+        return None
+
+
+def _report_progress(run: Run, after_step: int, stop: threading.Event, every: float = 5.0) -> None:
+    """Print a line per new evaluation in the run's log.csv (Ray forwards worker output to the
+    driver, prefixed with the task's name and pid): progress that works on any node."""
+    import csv
+
+    log, mtime = run.run_dir / "log.csv", None
+    while not stop.wait(every):
+        try:
+            if log.stat().st_mtime == mtime:
+                continue
+            mtime = log.stat().st_mtime
+            with open(log, newline="") as f:
+                rows = list(csv.DictReader(f))
+        except OSError:
+            continue
+        for row in rows:
+            if int(row["step"]) > after_step:
+                after_step = int(row["step"])
+                print(f"{run.label}: step {row['step']}/{run.steps}, score {float(row['normalized_score']):.1f} "
+                      f"(D4RL {float(row['d4rl_normalized_score']):.1f})", flush=True)
+
+
+def final_evaluation(run: Run, dataset, episodes: int, seed_base: int = FINAL_SEED_BASE) -> np.ndarray:
+    """Returns of the run's checkpointed policy over ``episodes`` seeded episodes, with the loop's
+    own ``evaluate`` and the algorithm rebuilt as ``train`` builds it."""
+    import torch
+
+    from agents import ALGORITHMS
+    from agents.data import prepare
+    from agents.loop import evaluate, make_config
+
+    algorithm_cls = ALGORITHMS[run.algorithm]
+    cfg = make_config(algorithm_cls, run.options)
+    data = prepare(dataset, getattr(cfg, "standardize", False), getattr(cfg, "absorbing", False))
+    algorithm = algorithm_cls(data.obs_dim, data.act_dim, cfg, run.steps)
+    state = torch.load(run.run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
+    algorithm.load_state_dict(state["algorithm"])
+    return evaluate(algorithm, data, dataset, episodes, seed_base=seed_base)
+
+
+def execute(run: Run) -> dict:
+    """Train (or resume) one run to its last step, evaluate it finally, and return its result.
+
+    The body of every sweep task, and callable in-process. Idempotent: rerun after any
+    interruption it continues from the checkpoint, and the final evaluation is kept in the run
+    folder once made."""
+    import torch
+
+    from agents import ALGORITHMS
+    from agents.loop import make_config, train
+
+    torch.set_num_threads(1)  # one task, one core: Ray reserves num_cpus=1 per task
+    start = time.perf_counter()
+    problem = conflict(run)
+    if problem:
+        raise ValueError(problem)
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(run.spec(), run.run_dir / "run.json")
+    write_json({"host": socket.gethostname(), "pid": os.getpid(),
+                "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds")},
+               run.run_dir / "worker.json")  # who holds the run now: `status` shows it
+    checkpoint = run.run_dir / "checkpoint.pt"
+    resumed_from = 0
+    if checkpoint.exists():
+        resumed_from = torch.load(checkpoint, map_location="cpu", weights_only=True)["step"]
+    print(f"{run.label}: {'resuming at step ' + str(resumed_from) if resumed_from else 'starting'} "
+          f"(pid {os.getpid()} on {socket.gethostname()})", flush=True)
+    try:
+        dataset = load_dataset(run.dataset, sizes=run.sizes, build=False, progress=False)
+    except DatasetError:
+        print(f"{run.label}: building {run.dataset} on {socket.gethostname()} (imitate-data build "
+              f"beforehand avoids this)", flush=True)
+        dataset = load_dataset(run.dataset, sizes=run.sizes, progress=False)
+
+    stop = threading.Event()
+    reporter = threading.Thread(target=_report_progress, args=(run, resumed_from, stop), daemon=True)
+    reporter.start()
+    try:
+        history = train(run.algorithm, dataset, steps=run.steps, seed=run.seed, eval_every=run.eval_every,
+                        eval_episodes=run.eval_episodes, out_dir=run.run_dir, resume=checkpoint.exists(),
+                        progress=False, precision=run.precision, compile=run.compile, **run.options)
+    finally:
+        stop.set()
+        reporter.join()
+
+    final = None
+    if run.final_episodes:
+        cached = _read_json(run.run_dir / "final.json")
+        if cached is not None and cached["episodes"] == run.final_episodes:
+            returns = np.array(cached["returns"])
+        else:
+            returns = final_evaluation(run, dataset, run.final_episodes)
+            write_json({"episodes": run.final_episodes, "returns": returns.tolist()}, run.run_dir / "final.json")
+        final = {"episodes": run.final_episodes, "seed_base": FINAL_SEED_BASE,
+                 "return_mean": float(returns.mean()), "return_std": float(returns.std()),
+                 "normalized_score": float(dataset.normalize_score(returns.mean())),
+                 "d4rl_normalized_score": float(dataset.d4rl_normalize_score(returns.mean())),
+                 "returns": returns.tolist()}
+    commit, dirty = _git_commit()
+    last = history[-1]
+    return {**run.spec(), "dataset_key": run.dataset_key,
+            "config": dataclasses.asdict(make_config(ALGORITHMS[run.algorithm], run.options)),
+            "last_evaluation": {k: last[k] for k in ("step", "normalized_score", "d4rl_normalized_score")},
+            "final_evaluation": final,
+            "evaluations": history,
+            "reference_scores": {"ours": [dataset.ref_min_score, dataset.ref_max_score],
+                                 "d4rl": [dataset.metadata["d4rl_ref_min_score"],
+                                          dataset.metadata["d4rl_ref_max_score"]]},
+            "wall_time_s": round(time.perf_counter() - start, 2),  # of the attempt that finished it
+            "resumed_from_step": resumed_from,
+            "host": socket.gethostname(), "package_version": _package_version(),
+            "torch_version": torch.__version__, "git_commit": commit, "git_dirty": dirty,
+            "finished": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
+
+
+def _summary(result: dict) -> str:
+    final = result["final_evaluation"] or result["last_evaluation"]
+    which = f"{final['episodes']} episodes" if "episodes" in final else "last evaluation"
+    return (f"score {final['normalized_score']:.1f} (D4RL {final['d4rl_normalized_score']:.1f}, {which}) "
+            f"in {result['wall_time_s']:.0f} s")
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise ImportError(f"imitate-sweep run needs Ray: {SWEEP_EXTRA}") from None
+    return ray
+
+
+def run_sweep(runs: list[Run], *, address: str | None = None, max_retries: int = 3, progress: bool = True
+              ) -> tuple[list[Run], list[tuple[Run, str]]]:
+    """Run every unfinished run as one Ray task (``num_cpus=1``) and write each result as it
+    arrives; returns (finished now, failed with their errors). Starts a local Ray on every core,
+    or joins ``address`` (``auto``, ``ray://host:10001``), unless Ray is already initialised."""
+    from tqdm import tqdm
+
+    ray = _import_ray()
+    todo = [run for run in runs if not run.result_path.exists()]
+    problems = [p for p in map(conflict, runs) if p]
+    if problems:
+        raise ValueError(problems[0] + (f" ({len(problems) - 1} more such runs)" if len(problems) > 1 else ""))
+    if len(todo) < len(runs):
+        print(f"{len(runs) - len(todo)} of {len(runs)} runs already finished: skipped")
+    if not todo:
+        return [], []
+    if not ray.is_initialized():
+        context = ray.init(address=address)
+        if getattr(context, "dashboard_url", None):  # only with ray[default] installed
+            print(f"Ray dashboard: http://{context.dashboard_url}")
+    print(f"{len(todo)} runs on {int(ray.cluster_resources().get('CPU', 0))} CPUs "
+          f"(results in {Path(todo[0].results_root)}, runs in {Path(todo[0].runs_root)})")
+    task = ray.remote(num_cpus=1, max_retries=max_retries)(execute)
+    pending = {task.options(name=run.label.replace(" ", "/")).remote(run): run for run in todo}
+    finished, failed = [], []
+    with tqdm(total=len(todo), desc="runs finished", unit="run", disable=not progress, dynamic_ncols=True) as bar:
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            run = pending.pop(ready[0])
+            try:
+                result = ray.get(ready[0])
+            except Exception as e:  # the run's own error, or its worker died more than max_retries times
+                failed.append((run, str(e).strip().splitlines()[-1]))
+                bar.write(f"FAILED {run.label}: {failed[-1][1]}")
+            else:
+                write_json(result, run.result_path)
+                finished.append(run)
+                bar.write(f"done {run.label}: {_summary(result)}")
+            bar.update(1)
+    return finished, failed
+
+
+def run_in_process(runs: list[Run]) -> list[Run]:
+    """The same runs one after another in this process, without Ray (benchmarks/bench_sweep.py's
+    reference; also a way to debug one run)."""
+    todo = [run for run in runs if not run.result_path.exists()]
+    for run in todo:
+        write_json(execute(run), run.result_path)
+    return todo
+
+
+# -- status --------------------------------------------------------------------------------
+
+def _stems(root: Path, depth_glob: str) -> set[tuple[str, str, str]]:
+    found = set()
+    for path in Path(root).glob(depth_glob):
+        algorithm, dataset, stem = path.parts[-3], path.parts[-2], path.name.removesuffix(".json")
+        if _STEM.fullmatch(stem) and not stem.startswith("."):
+            found.add((algorithm, dataset, stem))
+    return found
+
+
+def run_states(results_root: Path, runs_root: Path, algorithms: list[str] | None = None,
+               datasets: list[str] | None = None, stems: list[str] | None = None
+               ) -> list[tuple[str, str, str, str]]:
+    """(state, algorithm, dataset key, stem) over the grid: done (a result), running (a checkpoint
+    but no result: in progress, or interrupted and resumed by the next ``run``) or missing. An
+    axis left None is filled with what exists on disk (datasets: the twelve as well)."""
+    done = _stems(results_root, "*/*/*.json")
+    started = {(a, d, s) for a, d, s in _stems(runs_root, "*/*/*") if (Path(runs_root) / a / d / s / "checkpoint.pt").exists()}
+    found = done | started
+    algorithms = algorithms or sorted({a for a, _, _ in found})
+    datasets = datasets or list_datasets() + sorted({d for _, d, _ in found} - set(list_datasets()))
+    stems = stems or sorted({s for _, _, s in found}, key=lambda s: (int(_STEM.fullmatch(s)["steps"]), s))
+    states = []
+    for algorithm in algorithms:
+        for dataset in datasets:
+            for stem in stems:
+                key = (algorithm, dataset, stem)
+                states.append(("done" if key in done else "running" if key in started else "missing", *key))
+    return states
+
+
+def _status_line(state: str, algorithm: str, dataset: str, stem: str, results_root: Path, runs_root: Path) -> str:
+    line = f"{state:8} {algorithm:16} {dataset:30} {stem}"
+    if state == "done":
+        result = _read_json(Path(results_root) / algorithm / dataset / f"{stem}.json")
+        if result:
+            line += f"  {_summary(result)}"
+    elif state == "running":
+        folder = Path(runs_root) / algorithm / dataset / stem
+        log = (folder / "log.csv").read_text().strip().splitlines() if (folder / "log.csv").exists() else []
+        worker = _read_json(folder / "worker.json") or {}
+        steps = _STEM.fullmatch(stem)["steps"]
+        line += f"  evaluated at step {log[-1].split(',')[0] if len(log) > 1 else 0}/{steps}"
+        if worker:
+            line += f" (last started by pid {worker.get('pid')} on {worker.get('host')})"
+    return line
+
+
+# -- command line ------------------------------------------------------------------------------
+
+def _choose(given: list[str], universe: list[str], what: str) -> list[str]:
+    if given == ["all"]:
+        return list(universe)
+    for name in given:
+        if name not in universe:
+            close = difflib.get_close_matches(name, universe, n=3, cutoff=0.4)
+            raise ValueError(f"unknown {what} {name!r}" + (f"; did you mean {', '.join(close)}?" if close else "")
+                             + f" ({what}s: all, {', '.join(universe)})")
+    return list(dict.fromkeys(given))
+
+
+def plan(algorithms: list[str], datasets: list[str], seeds: list[int], steps: int, **settings) -> list[Run]:
+    """The runs of a sweep (``settings``: the other fields of ``Run``), checked before anything
+    starts: names, --set options, protocol."""
+    from agents import ALGORITHMS
+    from agents.loop import make_config
+
+    algorithms = _choose(algorithms, list(ALGORITHMS), "algorithm")
+    datasets = _choose(datasets, list_datasets(), "dataset")
+    first = Run(algorithms[0], datasets[0], seeds[0], steps, **settings)
+    for name in algorithms:
+        make_config(ALGORITHMS[name], first.options)  # an unknown --set option fails here, once
+    if first.steps <= 0 or first.eval_every <= 0 or first.eval_episodes < 0 or first.final_episodes < 0:
+        raise ValueError("--steps and --eval-every must be > 0, --eval-episodes and --final-episodes >= 0")
+    if first.precision not in ("fp32", "bf16"):
+        raise ValueError(f"precision must be fp32 or bf16, got {first.precision!r}")
+    return [dataclasses.replace(first, algorithm=a, dataset=d, seed=seed)
+            for a in algorithms for d in datasets for seed in dict.fromkeys(seeds)]
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="imitate-sweep", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    def folders(p):
+        p.add_argument("--results", type=Path, default=RESULTS_ROOT, help=f"result JSON files (default {RESULTS_ROOT})")
+        p.add_argument("--runs", type=Path, default=RUNS_ROOT,
+                       help=f"checkpoints and logs (default {RUNS_ROOT}; on a cluster, a shared folder lets a "
+                            f"retried task resume on another node)")
+
+    run = commands.add_parser("run", help="run every unfinished (algorithm, dataset, seed) as a Ray task")
+    run.add_argument("--algorithms", nargs="+", required=True, help="names of agents.ALGORITHMS, or all")
+    run.add_argument("--datasets", nargs="+", default=["all"], help="dataset names, or all (default)")
+    run.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    run.add_argument("--steps", type=int, required=True)
+    run.add_argument("--eval-every", type=int, default=10_000)
+    run.add_argument("--eval-episodes", type=int, default=10)
+    run.add_argument("--final-episodes", type=int, default=50,
+                     help="seeded episodes of the final evaluation after the last step (0: none)")
+    run.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    run.add_argument("--compile", action="store_true", help="train(compile=True): the algorithms' compiled losses")
+    run.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
+                     help="algorithm option for every algorithm of the sweep, e.g. --set batch_size=512")
+    run.add_argument("--sizes", default=None, help="a non-canonical dataset variant (see imitate-data)")
+    run.add_argument("--address", default=None,
+                     help="join a Ray cluster: auto (a `ray start` node of this machine) or ray://HEAD:10001; "
+                          "default: start Ray here on every core")
+    run.add_argument("--max-retries", type=int, default=3, help="Ray retries of a task whose worker died")
+    folders(run)
+
+    status = commands.add_parser("status", help="done / running / missing runs")
+    status.add_argument("--algorithms", nargs="+", default=None, help="default: those found")
+    status.add_argument("--datasets", nargs="+", default=None, help="default: the twelve and any found")
+    status.add_argument("--seeds", nargs="+", type=int, default=None, help="default: those found")
+    status.add_argument("--steps", type=int, default=None, help="default: those found")
+    status.add_argument("--precision", default="fp32", choices=["fp32", "bf16"], help="with --steps")
+    status.add_argument("--sizes", default=None, help="a non-canonical dataset variant")
+    folders(status)
+
+    table = commands.add_parser("table", help="Markdown table and figure of the results, the paper's beside")
+    table.add_argument("--steps", type=int, default=None, help="default: the largest found")
+    table.add_argument("--algorithms", nargs="+", default=None, help="default: those found and the paper's")
+    table.add_argument("--datasets", nargs="+", default=None, help="default: the twelve and any found")
+    table.add_argument("--results", type=Path, default=RESULTS_ROOT)
+    table.add_argument("--out", type=Path, default=Path("results") / "table1",
+                       help="writes OUT.md and OUT.png (default results/table1)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            from agents.cli import _options
+
+            _import_ray()  # before anything else: one line naming the extra
+            runs = plan(args.algorithms, args.datasets, args.seeds, args.steps, eval_every=args.eval_every,
+                        eval_episodes=args.eval_episodes, final_episodes=args.final_episodes,
+                        precision=args.precision, compile=args.compile, options=_options(args.options),
+                        sizes=DatasetSizes.parse(args.sizes), runs_root=args.runs.resolve(),
+                        results_root=args.results.resolve())
+            try:
+                _, failed = run_sweep(runs, address=args.address, max_retries=args.max_retries)
+            except KeyboardInterrupt:
+                print("\nimitate-sweep: interrupted; the same command resumes every unfinished run", file=sys.stderr)
+                return 130
+            for run, error in failed:
+                print(f"imitate-sweep: {run.label} failed: {error}", file=sys.stderr)
+            return 1 if failed else 0
+        if args.command == "status":
+            sizes = DatasetSizes.parse(args.sizes)
+            datasets = args.datasets and [d if sizes.is_canonical else f"{d}@{sizes.namespace}" for d in args.datasets]
+            stems = None
+            if args.seeds is not None and args.steps is not None:
+                stems = [Run("", "", seed, args.steps, precision=args.precision).stem for seed in args.seeds]
+            elif args.seeds is not None or args.steps is not None:
+                raise ValueError("status: give --seeds and --steps together (or neither: what exists)")
+            states = run_states(args.results, args.runs, args.algorithms, datasets, stems)
+            if not states:
+                print(f"no runs found under {args.results} or {args.runs}")
+                return 0
+            for state in states:
+                print(_status_line(*state, args.results, args.runs))
+            counts = {s: sum(1 for st in states if st[0] == s) for s in ("done", "running", "missing")}
+            print(", ".join(f"{n} {s}" for s, n in counts.items()))
+            return 0
+        from agents.table import write_table
+
+        md, png = write_table(args.results, args.out, steps=args.steps, algorithms=args.algorithms,
+                              datasets=args.datasets)
+        print(md.read_text())
+        print(f"written {md} and {png}")
+        return 0
+    except (ValueError, ImportError, DatasetError, FileNotFoundError) as e:
+        print(f"imitate-sweep: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
