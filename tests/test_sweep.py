@@ -1,0 +1,164 @@
+"""Sweeps on a local Ray started once for the module: two short runs on the tiny dataset."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+
+import pytest
+import torch
+
+from agents import ALGORITHMS
+from agents.loop import EVAL_SEED_BASE
+from agents.sweep import final_evaluation, main, plan, run_sweep
+from agents.table import paper_scores
+from conftest import SMALL
+from imitate_data import list_datasets
+
+ray = pytest.importorskip("ray")  # the `test` extra installs it; without it only these tests skip
+
+SIZES = ",".join(f"{k}={v}" for k, v in SMALL.__dict__.items())
+KEY = f"hopper-random+expert@{SMALL.namespace}"
+STEPS = 600
+SETTINGS = dict(eval_every=100, eval_episodes=2, final_episodes=3, sizes=SMALL,
+                options={"lr": 1e-3, "standardize": True})  # standardize: the final evaluation's data path too
+# What differs between two runs of the same unit by design: when, where and how long.
+VOLATILE = {"wall_time_s", "resumed_from_step", "host", "finished", "git_commit", "git_dirty"}
+
+
+@pytest.fixture(scope="module")
+def local_ray(session_env, small_dataset):
+    old = {k: os.environ.get(k) for k in session_env}
+    os.environ.update(session_env)  # the workers inherit the test's Minari root and zoo
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+    for k, v in old.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+def sweep_runs(root):
+    return plan(["bc", "bc-all"], ["hopper-random+expert"], [0], STEPS, runs_root=root / "runs",
+                results_root=root / "results", **SETTINGS)
+
+
+@pytest.fixture(scope="module")
+def whole(local_ray, tmp_path_factory):
+    root = tmp_path_factory.mktemp("sweep")
+    runs = sweep_runs(root)
+    finished, failed = run_sweep(runs, progress=False)
+    assert not failed and finished == runs
+    return root, runs
+
+
+def read(run) -> dict:
+    return json.loads(run.result_path.read_text())
+
+
+def test_the_sweep_writes_one_result_per_run_and_skips_them_next_time(whole):
+    root, runs = whole
+    for run in runs:
+        assert run.result_path == root / "results" / run.algorithm / KEY / f"seed0-{STEPS}.json"
+        result = read(run)
+        assert [row["step"] for row in result["evaluations"]] == list(range(100, STEPS + 1, 100))
+        assert result["config"] == dataclasses.asdict(ALGORITHMS[run.algorithm].Config(lr=1e-3, standardize=True))
+        assert result["final_evaluation"]["episodes"] == 3 and len(result["final_evaluation"]["returns"]) == 3
+        assert result["precision"] == "fp32" and result["steps"] == STEPS and result["package_version"]
+        assert "git_commit" in result and result["resumed_from_step"] == 0
+    mtimes = [run.result_path.stat().st_mtime_ns for run in runs]
+    start = time.perf_counter()
+    assert run_sweep(sweep_runs(root), progress=False) == ([], [])
+    assert time.perf_counter() - start < 1.0
+    assert [run.result_path.stat().st_mtime_ns for run in runs] == mtimes
+
+
+def test_a_killed_worker_is_retried_and_resumes_to_the_uninterrupted_result(whole, tmp_path):
+    _, reference = whole
+    runs = sweep_runs(tmp_path)
+    victim = runs[0]
+    outcome = []
+    sweep = threading.Thread(target=lambda: outcome.append(run_sweep(runs, progress=False)))
+    sweep.start()
+    killed_at = None
+    while sweep.is_alive() and killed_at is None:
+        checkpoint = victim.run_dir / "checkpoint.pt"
+        if checkpoint.exists() and (victim.run_dir / "worker.json").exists():
+            killed_at = torch.load(checkpoint, weights_only=True)["step"]
+            os.kill(json.loads((victim.run_dir / "worker.json").read_text())["pid"], signal.SIGKILL)
+        time.sleep(0.02)
+    sweep.join(timeout=300)
+    assert killed_at is not None and killed_at < STEPS, "the run finished before it could be killed"
+    finished, failed = outcome[0]
+    assert not failed and len(finished) == 2
+    resumed = read(victim)
+    assert 0 < resumed["resumed_from_step"] < STEPS  # Ray retried it and it resumed
+    for run, ref in zip(runs, reference):
+        got, want = read(run), read(ref)
+        assert {k: v for k, v in got.items() if k not in VOLATILE} == {k: v for k, v in want.items() if k not in VOLATILE}
+
+
+def test_the_final_evaluation_rebuilds_the_trained_policy(whole, small_dataset):
+    _, runs = whole
+    run = runs[1]  # bc-all on standardised observations
+    returns = final_evaluation(run, small_dataset, run.eval_episodes, seed_base=EVAL_SEED_BASE)
+    assert returns.mean() == read(run)["evaluations"][-1]["return_mean"]
+
+
+def test_other_settings_never_reuse_a_result(whole):
+    root, runs = whole
+    other = [dataclasses.replace(run, eval_every=200) for run in runs]
+    with pytest.raises(ValueError, match="made with other settings.*eval_every=100 there, 200 here"):
+        run_sweep(other, progress=False)
+
+
+def test_status_without_ray(whole, monkeypatch, capsys):
+    root, runs = whole
+    shutil.copytree(runs[0].run_dir, runs[0].run_dir.with_name(f"seed1-{STEPS}"))  # a checkpoint, no result
+    monkeypatch.setitem(sys.modules, "ray", None)
+    assert main(["status", "--results", str(root / "results"), "--runs", str(root / "runs"), "--algorithms", "bc",
+                 "bc-all", "--datasets", "hopper-random+expert", "--sizes", SIZES, "--seeds", "0", "1", "2",
+                 "--steps", str(STEPS)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    states = [line.split()[:2] + [line.split()[3]] for line in lines[:-1]]
+    assert states == [["done", "bc", "seed0-600"], ["running", "bc", "seed1-600"], ["missing", "bc", "seed2-600"],
+                      ["done", "bc-all", "seed0-600"], ["missing", "bc-all", "seed1-600"],
+                      ["missing", "bc-all", "seed2-600"]]
+    assert lines[-1] == "2 done, 1 running, 3 missing"
+    shutil.rmtree(runs[0].run_dir.with_name(f"seed1-{STEPS}"))
+
+
+def test_table_on_partial_results_marks_the_missing_cells(whole, tmp_path, monkeypatch):
+    root, runs = whole
+    shutil.copytree(root / "results", tmp_path / "results")
+    (tmp_path / "results" / runs[1].result_path.relative_to(root / "results")).unlink()  # bc-all not done
+    monkeypatch.setitem(sys.modules, "ray", None)
+    assert main(["table", "--results", str(tmp_path / "results"), "--out", str(tmp_path / "table1"),
+                 "--algorithms", "bc", "bc-all", "recoil", "--datasets", "hopper-random+expert", KEY]) == 0
+    md = (tmp_path / "table1.md").read_text()
+    bc = read(runs[0])["final_evaluation"]["d4rl_normalized_score"]
+    assert f"| {KEY} | {bc:.1f} ± 0.0 (n=1) | missing | missing |" in md
+    assert "| hopper-random+expert | missing | missing | missing [95.04 ± 4.48] |" in md  # the paper's ReCOIL
+    assert (tmp_path / "table1.png").stat().st_size > 10_000
+
+
+def test_the_paper_table_names_every_dataset_and_known_algorithms():
+    scores, source = paper_scores()
+    assert "Table 1" in source and len(scores) == 48
+    assert {d for _, d in scores} == set(list_datasets())
+    assert {a for a, _ in scores} <= set(ALGORITHMS)
+    assert scores[("smodice", "ant-random+few-expert")] == (-6.10, 7.85)
+
+
+def test_run_without_ray_fails_in_one_line_naming_the_extra(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    assert main(["run", "--algorithms", "bc", "--steps", "10"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and 'pip install -e ".[sweep]"' in err
