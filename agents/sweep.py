@@ -342,7 +342,7 @@ def _stems(root: Path, depth_glob: str) -> set[tuple[str, str, str]]:
     found = set()
     for path in Path(root).glob(depth_glob):
         algorithm, dataset, stem = path.parts[-3], path.parts[-2], path.name.removesuffix(".json")
-        if _STEM.fullmatch(stem) and not stem.startswith("."):
+        if _STEM.fullmatch(stem):  # not temporary files nor other folders
             found.add((algorithm, dataset, stem))
     return found
 
@@ -358,7 +358,8 @@ def run_states(results_root: Path, runs_root: Path, algorithms: list[str] | None
     found = done | started
     algorithms = algorithms or sorted({a for a, _, _ in found})
     datasets = datasets or list_datasets() + sorted({d for _, d, _ in found} - set(list_datasets()))
-    stems = stems or sorted({s for _, _, s in found}, key=lambda s: (int(_STEM.fullmatch(s)["steps"]), s))
+    order = lambda s: (int(_STEM.fullmatch(s)["steps"]), s.partition("-")[2], int(_STEM.fullmatch(s)["seed"]))
+    stems = stems or sorted({s for _, _, s in found}, key=order)
     states = []
     for algorithm in algorithms:
         for dataset in datasets:

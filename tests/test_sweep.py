@@ -55,7 +55,7 @@ def whole(local_ray, tmp_path_factory):
     root = tmp_path_factory.mktemp("sweep")
     runs = sweep_runs(root)
     finished, failed = run_sweep(runs, progress=False)
-    assert not failed and finished == runs
+    assert not failed and sorted(r.label for r in finished) == sorted(r.label for r in runs)  # in finishing order
     return root, runs
 
 
