@@ -184,13 +184,13 @@ def final_evaluation(run: Run, dataset, episodes: int, seed_base: int = FINAL_SE
 
     from agents import ALGORITHMS
     from agents.data import prepare
-    from agents.loop import evaluate, make_config
+    from agents.loop import evaluate
 
     algorithm_cls = ALGORITHMS[run.algorithm]
-    cfg = make_config(algorithm_cls, run.options)
+    state = torch.load(run.run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
+    cfg = algorithm_cls.Config(**state["config"])  # as trained: task defaults and --set included
     data = prepare(dataset, getattr(cfg, "standardize", False), getattr(cfg, "absorbing", False))
     algorithm = algorithm_cls(data.obs_dim, data.act_dim, cfg, run.steps)
-    state = torch.load(run.run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
     algorithm.load_state_dict(state["algorithm"])
     return evaluate(algorithm, data, dataset, episodes, seed_base=seed_base)
 
@@ -203,8 +203,7 @@ def execute(run: Run) -> dict:
     folder once made."""
     import torch
 
-    from agents import ALGORITHMS
-    from agents.loop import make_config, train
+    from agents.loop import train
 
     torch.set_num_threads(1)  # one task, one core: Ray reserves num_cpus=1 per task
     start = time.perf_counter()
@@ -256,7 +255,8 @@ def execute(run: Run) -> dict:
     commit, dirty = _git_commit()
     last = history[-1]
     return {**run.spec(), "dataset_key": run.dataset_key,
-            "config": dataclasses.asdict(make_config(ALGORITHMS[run.algorithm], run.options)),
+            # the config the run trained with: the algorithm's task defaults and --set applied
+            "config": torch.load(checkpoint, map_location="cpu", weights_only=True)["config"],
             "last_evaluation": {k: last[k] for k in ("step", "normalized_score", "d4rl_normalized_score")},
             "final_evaluation": final,
             "evaluations": history,
