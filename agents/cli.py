@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
                         help="bf16 autocast of the updates (fast with AMX; see benchmarks/bench_agents.py)")
     parser.add_argument("--compile", action="store_true",
-                        help="torch.compile the algorithm's losses (bc, bc-all, iqlearn, smodice; see benchmarks/bench_agents.py)")
+                        help="torch.compile the algorithm's losses (recoil, bc, bc-all, iqlearn, smodice; see benchmarks/bench_agents.py)")
     parser.add_argument("--sizes", default=None, help="a non-canonical dataset variant (see imitate-data)")
     parser.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
                         help="algorithm option, e.g. --set beta=0.5 --set divergence=reverse_kl")

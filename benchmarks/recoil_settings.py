@@ -146,9 +146,9 @@ def plot(task: str, tried: list[dict]) -> None:
 def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], command: str) -> None:
     lines = ["# recoil: per-task settings by the divergence rule (critic-only runs)", "",
              f"Command: `{command}`", "",
-             "Rule (`agents.recoil.critic_diverged`): max |Q| of the target twin stays finite, and below 1.1 x 200 "
-             "after the warm-up of 1 / ((1 - gamma) tau) = 20k updates, and the critic loss does not grow tenfold "
-             "over the last half. Settings tried in order (layernorm off "
+             "Rule (`agents.recoil.critic_diverged`, checked at every record): max |Q| of the target twin stays "
+             "finite; the critic loss does not grow tenfold over the last half; after the warm-up of "
+             "1 / ((1 - gamma) tau) = 20k updates, max |Q| is not above 1.1 x 200 while rising over the last half. Settings tried in order (layernorm off "
              "first, temperatures 2.5, 5, 10, 20); each stops at the first record that fails. No policy is "
              "trained and no return is evaluated.", "",
              "| task | setting | outcome | critic updates | final critic loss | max max-abs-Q |", "|---|---|---|---|---|---|"]

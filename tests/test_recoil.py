@@ -67,8 +67,9 @@ def test_released_initialisation_and_layernorm():
 def test_divergence_rule():
     steps = [10_000, 20_000, 30_000, 40_000]
     assert critic_diverged(steps, [150, 180, 199, 210], [50, 40, 45, 60]) is None
-    assert critic_diverged(steps, [600, 180, 199, 210], [50, 40, 45, 60]) is None  # overshoot in the warm-up
-    assert "max |Q|" in critic_diverged(steps, [150, 180, 230, 210], [50, 40, 45, 60])
+    assert critic_diverged([5000, 10_000], [600, 700], [50, 40]) is None  # overshoot in the warm-up
+    assert critic_diverged(steps, [600, 500, 450, 400], [50, 40, 45, 40]) is None  # above the bound, falling
+    assert "rising" in critic_diverged(steps, [150, 180, 199, 230], [50, 40, 45, 60])
     assert "max |Q|" in critic_diverged(steps, [150, math.nan, 190, 190], [50, 40, 45, 60])
     assert "max |Q|" in critic_diverged(steps, [math.inf, 180, 190, 190], [50, 40, 45, 60])
     assert "grew" in critic_diverged(steps, [150, 180, 199, 210], [50, 40, 45, 450])  # 10x over 20k..40k
