@@ -31,6 +31,7 @@ class ORILConfig(TD3BCConfig, DiscriminatorOptions):
 class ORIL(DiscriminatorRewardAlgorithm):
     Config = ORILConfig
     name = "oril"
+    compiled = ("critic_loss",)
     log_keys = ("critic_loss", "actor_loss")
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: ORILConfig, total_steps: int):

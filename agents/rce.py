@@ -37,6 +37,7 @@ class RCEConfig(TD3BCConfig):
 class RCE(Algorithm):
     Config = RCEConfig
     name = "rce"
+    compiled = ("critic_loss",)
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: RCEConfig, total_steps: int):
         super().__init__(obs_dim, act_dim, cfg, total_steps)
