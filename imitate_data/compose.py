@@ -136,8 +136,7 @@ def build(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = T
     comp = parse_name(name)
     folder = task_folder(comp.task, sizes)
     with storage.file_lock(folder / ".lock"):
-        storage.clear_stale_staging(folder)
-        storage.clear_stale_staging(folder / comp.minari_name)
+        storage.clear_stale_staging(folder)  # also the caches' .tmp-transitions-* of every split of the task
         needed = ["expert"] + (["medium"] if comp.offline_level == "medium" else [])
         zoo = {level: policies.load_policy(comp.task, level) for level in needed}  # fails at once
         if force:

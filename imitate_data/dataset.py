@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 
 from imitate_data import compose, importers, storage
-from imitate_data.registry import Composition, DatasetSizes, env_id
+from imitate_data.registry import Composition, DatasetSizes, InputTypeError, check_name, env_id
 from imitate_data.storage import DatasetError
 from imitate_data.transitions import Transitions
 
@@ -82,12 +82,31 @@ class ImitationDataset:
         """Both splits as ``minari.MinariDataset`` objects."""
         import minari
 
-        return {split: minari.load_dataset(sid) for split, sid in self.minari_ids.items()}
+        with storage.minari_env():  # Minari reads MINARI_DATASETS_PATH itself: give it the absolute root
+            return {split: minari.load_dataset(sid) for split, sid in self.minari_ids.items()}
+
+
+def check_arguments(name: object, sizes: object, source: object = "zoo", files: object = None,
+                    folder: object = None) -> None:
+    """Clear errors for arguments of the wrong type, before anything is read or written."""
+    check_name(name)
+    if not isinstance(sizes, DatasetSizes):
+        raise InputTypeError(f"sizes must be a DatasetSizes, e.g. DatasetSizes(offline_steps=5000) (or "
+                             f"DatasetSizes.parse('offline_steps=5000')), not {type(sizes).__name__} ({sizes!r}).")
+    if not isinstance(source, str):
+        raise InputTypeError(f"source must be 'zoo', 'd4rl' or 'minari', not {type(source).__name__} ({source!r}).")
+    if files is not None and (not isinstance(files, dict)
+                              or not all(isinstance(k, str) and isinstance(v, (str, Path)) for k, v in files.items())):
+        raise InputTypeError(f"files must map levels to paths, e.g. {{'random': 'hopper_random-v2.hdf5', 'expert': "
+                             f"'hopper_expert-v2.hdf5'}}, not {files!r}.")
+    if folder is not None and not isinstance(folder, (str, Path)):
+        raise InputTypeError(f"folder must be a path, not {type(folder).__name__} ({folder!r}).")
 
 
 def build_dataset(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = True,
                   force: bool = False) -> None:
     """Record and compose ``name`` (and its sources) unless already built and current."""
+    check_arguments(name, sizes)
     compose.build(name, sizes, progress=progress, force=force)
 
 
@@ -102,6 +121,7 @@ def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes:
     ``source="minari"`` composes datasets in the local Minari root (``download=True``: let
     Minari fetch them), including the robotics compositions (``importers.robotics_datasets()``).
     """
+    check_arguments(name, sizes, source, files, folder)
     if source != "zoo":
         comp, split_ids = importers.prepare(name, source, sizes=sizes, files=files, folder=folder, download=download,
                                             build_missing=build, progress=progress)

@@ -2,12 +2,11 @@
 Minari dataset per split."""
 from __future__ import annotations
 
-import contextlib
+import glob
 import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Iterator
 
 import h5py
 import numpy as np
@@ -26,15 +25,18 @@ def export_d4rl(dataset: ImitationDataset, out_dir: Path) -> list[Path]:
     """``<out_dir>/<name>-<split>.hdf5`` with D4RL's keys (observations, actions, rewards,
     terminals, timeouts), ``next_observations`` as in D4RL's later files, and the provenance
     flag as ``infos/is_expert``; episodes stay consecutive, as ``qlearning_dataset`` expects."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    splits = (("offline", dataset.offline), ("expert", dataset.expert))
+    need = sum(_d4rl_bytes(t) for _, t in splits)
+    out_dir = storage.check_folder(Path(out_dir).expanduser(), "the export folder", need)
     written = []
-    for split, transitions in (("offline", dataset.offline), ("expert", dataset.expert)):
+    for split, transitions in splits:
         path = out_dir / f"{dataset.name}-{split}.hdf5"
+        for stale in out_dir.glob(f".{glob.escape(path.name)}.*.tmp"):  # left by a killed export
+            stale.unlink(missing_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=out_dir)
         os.close(fd)
         try:
-            with h5py.File(tmp, "w") as f:
+            with storage.writing(path, "the export"), h5py.File(tmp, "w") as f:
                 for key in ("observations", "actions", "next_observations", "rewards", "terminals", "timeouts"):
                     f.create_dataset(key, data=np.asarray(getattr(transitions, key)))
                 f.create_dataset("infos/is_expert", data=np.asarray(transitions.is_expert))
@@ -42,6 +44,7 @@ def export_d4rl(dataset: ImitationDataset, out_dir: Path) -> list[Path]:
                     {k: v for k, v in dataset.metadata.items() if k not in ("observation_space", "action_space")},
                     default=list)
                 f.attrs["minari_id"] = dataset.minari_ids[split]
+            os.chmod(tmp, storage.file_mode())  # mkstemp creates 0600: give the file what the umask says
             os.replace(tmp, path)
         finally:
             Path(tmp).unlink(missing_ok=True)
@@ -49,27 +52,16 @@ def export_d4rl(dataset: ImitationDataset, out_dir: Path) -> list[Path]:
     return written
 
 
+def _d4rl_bytes(transitions) -> int:
+    """About what one split takes in D4RL's layout (its arrays; HDF5 adds little)."""
+    return sum(np.asarray(getattr(transitions, key)[:1]).nbytes * len(transitions)
+               for key in ("observations", "actions", "next_observations", "rewards", "terminals", "timeouts",
+                           "is_expert"))
+
+
 def default_minari_ids(dataset: ImitationDataset) -> dict[str, str]:
     """``<namespace>-export/<task>/<offline>-<expert>/<split>-v0``: beside the splits, never on them."""
     return {split: sid.replace("/", "-export/", 1) for split, sid in dataset.minari_ids.items()}
-
-
-@contextlib.contextmanager
-def _minari_root(root: Path | None) -> Iterator[None]:
-    """storage resolves every dataset path from MINARI_DATASETS_PATH at each call: point it at
-    ``root`` while writing (one thread; the variable is restored afterwards)."""
-    if root is None:
-        yield
-        return
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(Path(root).expanduser().resolve())
-    try:
-        yield
-    finally:
-        if old is None:
-            del os.environ["MINARI_DATASETS_PATH"]
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = old
 
 
 def export_minari(dataset: ImitationDataset, prefix: str | None = None, root: Path | None = None) -> list[str]:
@@ -77,12 +69,24 @@ def export_minari(dataset: ImitationDataset, prefix: str | None = None, root: Pa
     ``default_minari_ids``) in the Minari root ``root`` (default: the current one). Episodes are
     copied out of the sources, not linked, so the datasets can be moved or shared and read by
     Minari, d3rlpy or torchrl alone; metadata (reference scores, provenance) comes along."""
+    if prefix is not None and not isinstance(prefix, str):
+        raise ValueError(f"prefix must be a string such as 'mine/hopper-mix', not {prefix!r}.")
     if prefix is not None and "+" in prefix:
         raise ValueError(f"prefix {prefix!r}: Minari ids may not contain '+'; use '-' or '_'.")
     ids = default_minari_ids(dataset) if prefix is None else {s: f"{prefix}/{s}-v{VERSION}" for s in dataset.minari_ids}
+    for sid in ids.values():  # the prefix becomes folders under the root: nothing may climb out of it
+        try:
+            storage.check_dataset_id(sid)
+        except ValueError as e:
+            raise ValueError(f"prefix {prefix!r} gives {e}") from None
+    if root is not None:
+        storage.check_folder(Path(root).expanduser(), "the Minari root to export to")
     for split, sid in dataset.minari_ids.items():
         spaces = importers.spaces_of(sid)
         metadata = {k: v for k, v in storage.read_metadata(sid).items() if k not in _MINARI_MANAGED}
+        for key in ("author", "author_email"):  # Minari stores sets, which JSON gives back as lists
+            if isinstance(metadata.get(key), (list, tuple)):
+                metadata[key] = set(metadata[key])
         metadata["imitate_data"] = {**metadata.get("imitate_data", {}), "kind": "export", "exported_from": sid}
         episodes, sources = [], []
         with storage.episode_groups(sid) as groups:  # follows the external links into the sources
@@ -90,6 +94,6 @@ def export_minari(dataset: ImitationDataset, prefix: str | None = None, root: Pa
                 episode = groups[i]
                 episodes.append(Episode(**storage.read_episode(episode), seed=int(episode.attrs["seed"])))
                 sources.append(str(episode.attrs["source"]))
-        with _minari_root(root):
+        with storage.minari_env(root):
             storage.write_minari_dataset(ids[split], spaces, metadata, episodes=episodes, sources=sources)
     return [ids[split] for split in dataset.minari_ids]

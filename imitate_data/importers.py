@@ -46,9 +46,10 @@ from gymnasium.envs.registration import EnvSpec
 
 from imitate_data import compose, storage
 from imitate_data.collect import Episode, base_seed, mean_return
+from imitate_data.envs import KITCHEN_ENV, EnvironmentRefused, EnvironmentUnavailable, make_env, spec_from_json
 from imitate_data.policies import UniformRandomPolicy
 from imitate_data.registry import (D4RL_REF_SCORES, LEVELS, NAMESPACE, VERSION, Composition, DatasetSizes,
-                                   env_id, parse_name)
+                                   check_name, env_id, parse_name)
 from imitate_data.storage import DatasetError
 
 SOURCES = ("d4rl", "minari")
@@ -60,7 +61,6 @@ D4RL_DIR_ENV = "IMITATE_DATA_D4RL_DIR"
 ANT_V2_OBS_DIM = 111
 ANT_V2_WORLD_CONTACT = slice(27, 33)
 MINARI_MUJOCO_DATASETS = {"random": "simple-v0", "medium": "medium-v0", "expert": "expert-v0"}
-KITCHEN_ENV = "FrankaKitchen-v1"
 NO_SEED = -1  # episode seed attribute when the source recorded none
 NEXT_OBS_TOLERANCE = 1e-5
 
@@ -115,10 +115,6 @@ def robotics_datasets() -> list[str]:
 
 # --- environments ------------------------------------------------------------------------
 
-class EnvironmentUnavailable(RuntimeError):
-    """The environment of a dataset cannot be made here (the data itself still loads)."""
-
-
 @dataclass(frozen=True)
 class EnvSpaces:
     """What ``storage.write_minari_dataset`` needs of an environment, without making it: the
@@ -139,40 +135,12 @@ def spaces_of(dataset_id: str) -> EnvSpaces:
     return EnvSpaces(deserialize_space(meta["observation_space"]), deserialize_space(meta["action_space"]), spec)
 
 
-def make_env(env: str | EnvSpec, **kwargs) -> gym.Env:
-    """``gym.make`` for the environments of imported data, with the failures known here turned
-    into one clear ``EnvironmentUnavailable``: gymnasium-robotics missing, and FrankaKitchen-v1,
-    which fails an assertion with current mujoco releases."""
-    name = env if isinstance(env, str) else env.id
-    try:
-        if isinstance(env, str) and name not in gym.registry:
-            import gymnasium_robotics  # registers the robotics environments
-
-            gym.register_envs(gymnasium_robotics)
-        made = gym.make(env, **kwargs)
-        if name == KITCHEN_ENV:
-            made.reset()  # the kitchen fails in make() or at its first reset, depending on the release
-        return made
-    except ModuleNotFoundError as e:
-        raise EnvironmentUnavailable(f"{name} needs the module {e.name!r}, which is not installed; the robotics "
-                                     "environments come with pip install 'imitate-data[robotics]'.") from e
-    except AssertionError as e:
-        if name != KITCHEN_ENV:
-            raise
-        import mujoco
-
-        raise EnvironmentUnavailable(
-            f"{KITCHEN_ENV} cannot be made with mujoco {mujoco.__version__}: gymnasium-robotics' kitchen fails an "
-            "assertion in mujoco_utils.get_joint_qpos (a known incompatibility with recent mujoco releases). The "
-            "data loads and trains; to evaluate, use an environment with an older mujoco release that "
-            "gymnasium-robotics supports.") from e
-
-
 def make_dataset_env(metadata: dict, **kwargs) -> gym.Env:
-    """The environment recorded in an imported dataset's metadata (``ImitationDataset.make_env``)."""
+    """The environment recorded in an imported dataset's metadata (``ImitationDataset.make_env``),
+    made only from a registered id with checked arguments (see ``envs``)."""
     if "env_spec" not in metadata:
         raise EnvironmentUnavailable(f"{metadata.get('dataset_id')} records no environment: its source had none.")
-    return make_env(EnvSpec.from_json(metadata["env_spec"]), **kwargs)
+    return make_env(spec_from_json(metadata["env_spec"], str(metadata.get("dataset_id"))), **kwargs)
 
 
 # --- validation helpers ----------------------------------------------------------------------
@@ -370,7 +338,8 @@ def _minari_dataset(dataset_id: str, download: bool):
                            f"`minari download {dataset_id}` or load_dataset(..., download=True) where there is "
                            "internet, or point MINARI_DATASETS_PATH at the root that holds it.")
     try:
-        return minari.load_dataset(dataset_id, download=download)
+        with storage.minari_env():  # Minari reads MINARI_DATASETS_PATH itself: give it the absolute root
+            return minari.load_dataset(dataset_id, download=download)
     except Exception as e:  # Minari's readers and downloaders raise many kinds; name the dataset once
         raise DatasetError(f"{dataset_id} cannot be loaded by Minari ({type(e).__name__}: {e}).") from e
 
@@ -481,7 +450,7 @@ def namespace(source: str, sizes: DatasetSizes) -> str:
 
 def composition(name: str, source: str) -> tuple[Composition, RoboticsTask | None]:
     """The composition ``name`` names, and its robotics task if it is one (``source="minari"`` only)."""
-    base = name.strip().removesuffix(f"-v{VERSION}")
+    base = check_name(name).strip().removesuffix(f"-v{VERSION}")
     if base in ROBOTICS_COMPOSITIONS:
         if source != "minari":
             raise ValueError(f"{base} is a robotics composition, read from Minari's D4RL ports: use source='minari' "
@@ -707,8 +676,7 @@ def _score_metadata(p: _Plan, ref: tuple[float, float]) -> dict:
 def build(p: _Plan, progress: bool = True) -> None:
     """Import whichever input is missing or changed, then compose the splits and caches."""
     with storage.file_lock(p.folder / ".lock"):
-        storage.clear_stale_staging(p.folder)
-        storage.clear_stale_staging(p.folder / p.comp.minari_name)
+        storage.clear_stale_staging(p.folder)  # also the caches' .tmp-transitions-* of every split of the task
         _check_same_dims(p)
         stale = [level for level in p.inputs if _source_problem(p, level) is not None]
         loaded = {level: _read(p, level) for level in stale}

@@ -6,6 +6,7 @@ every composition also has a Minari id in which ``+`` becomes ``-``.
 from __future__ import annotations
 
 import difflib
+import numbers
 from dataclasses import dataclass
 
 NAMESPACE = "imitate"
@@ -48,6 +49,29 @@ def env_id(task: str) -> str:
 PROTOCOL_EXPERT_TRAJECTORIES = {"hopper": 200, "halfcheetah": 200, "walker2d": 100, "ant": 200}
 
 
+class InputTypeError(TypeError, ValueError):
+    """An argument of the wrong type (also a ValueError, so that the command lines report it as bad input)."""
+
+
+def check_name(name: object, what: str = "dataset name") -> str:
+    if not isinstance(name, str):
+        raise InputTypeError(f"The {what} must be a string such as 'hopper-random+expert', not "
+                             f"{type(name).__name__} ({name!r}). All datasets: imitate-data list.")
+    return name
+
+
+# (low, high) of each DatasetSizes field: high keeps a build within what a machine holds
+# (offline_steps=10M of Ant is about 9 GB on disk) and the seed within numpy's 32-bit seeds.
+SIZE_BOUNDS: dict[str, tuple[int, int]] = {
+    "offline_steps": (1, 10_000_000),
+    "expert_trajectories": (1, 100_000),
+    "few_expert_trajectories": (1, 100_000),
+    "expert_split_steps": (1, 10_000_000),
+    "reference_episodes": (1, 100_000),
+    "seed": (0, 2**31 - 1),
+}
+
+
 @dataclass(frozen=True)
 class DatasetSizes:
     """How much data each dataset holds. The defaults are the paper's protocol (canonical);
@@ -62,11 +86,18 @@ class DatasetSizes:
     seed: int = 0
 
     def __post_init__(self):
-        for field in ("offline_steps", "few_expert_trajectories", "expert_split_steps", "reference_episodes"):
-            if getattr(self, field) < 1:
-                raise ValueError(f"DatasetSizes.{field} must be >= 1, got {getattr(self, field)}")
-        if self.expert_trajectories is not None and self.expert_trajectories < 1:
-            raise ValueError(f"DatasetSizes.expert_trajectories must be >= 1, got {self.expert_trajectories}")
+        # Every field becomes part of a Minari namespace (a folder name) and sizes what is
+        # recorded: integers only (no bool, float, NaN or string), inside bounds that a build can meet.
+        for field, (low, high) in SIZE_BOUNDS.items():
+            value = getattr(self, field)
+            if field == "expert_trajectories" and value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                raise InputTypeError(f"DatasetSizes.{field} must be an integer, got {value!r} "
+                                     f"({type(value).__name__}).")
+            if not low <= value <= high:
+                raise ValueError(f"DatasetSizes.{field} must be in [{low}, {high}], got {value}.")
+            object.__setattr__(self, field, int(value))  # numpy integers become ints (names, JSON)
 
     @classmethod
     def parse(cls, text: str | None) -> DatasetSizes:
@@ -148,7 +179,7 @@ def list_datasets() -> list[str]:
 
 def parse_name(name: str) -> Composition:
     """``hopper-random+expert`` or ``hopper-random+expert-v0`` -> its Composition."""
-    base = name.strip()
+    base = check_name(name).strip()
     suffix = f"-v{VERSION}"
     if base.endswith(suffix):
         base = base[: -len(suffix)]

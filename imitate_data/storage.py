@@ -18,10 +18,12 @@ recomputes every digest from the bytes.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 import uuid
@@ -49,30 +51,140 @@ class DatasetError(RuntimeError):
     """A dataset on disk is missing, corrupt, truncated or of another version."""
 
 
-def atomic_torch_save(obj, path: Path) -> None:
-    """``torch.save`` to a temporary file in the same folder, fsync, then rename over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+class StorageError(DatasetError):
+    """A folder cannot be written: read-only, not a folder, or without the free space needed."""
+
+
+_NOT_WRITABLE = {errno.EROFS: "the file system is read-only", errno.EACCES: "permission denied",
+                 errno.EPERM: "operation not permitted"}
+
+
+def storage_error(path: Path, e: OSError, what: str = "", fix: str = "") -> StorageError:
+    """An OSError met while writing ``path`` as one message naming the path and what is needed."""
+    what = f"{what} " if what else ""
+    if e.errno == errno.ENOSPC or e.errno == getattr(errno, "EDQUOT", -1):
+        need = "free space on that disk (or a quota raise)"
+    elif e.errno in _NOT_WRITABLE:
+        need = f"write access ({_NOT_WRITABLE[e.errno]})"
+    elif e.errno in (errno.ENOTDIR, errno.EEXIST):
+        need = "a folder there, but a file is in the way"
+    else:
+        need = f"a writable folder ({e.strerror or e})"
+    return StorageError(f"Cannot write {what}{path}: it needs {need}.{' ' + fix if fix else ''}")
+
+
+@contextlib.contextmanager
+def writing(path: Path, what: str = "", fix: str = "") -> Iterator[None]:
+    """Turn the OSErrors of a write under ``path`` (full disk, read-only, not a folder) into a ``StorageError``."""
     try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp's 0600 would keep shipped checkpoints from other users
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        yield
+    except StorageError:
         raise
+    except OSError as e:
+        if e.errno is None:
+            raise
+        raise storage_error(Path(getattr(e, "filename", None) or path), e, what, fix) from e
+
+
+def file_mode() -> int:
+    """The mode the umask gives a new file (0o666 & ~umask): what ``open`` would create."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def check_folder(path: Path, what: str, need_bytes: int = 0, fix: str = "") -> Path:
+    """Create ``path`` if needed and check that it is a writable folder with ``need_bytes`` free;
+    else a ``StorageError`` naming the path and what is needed."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise StorageError(f"{what} {path} is a file, not a folder: name a folder (it is created if missing)."
+                           + (f" {fix}" if fix else ""))
+    with writing(path, what, fix):
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    if need_bytes:
+        free = shutil.disk_usage(path).free
+        if free < need_bytes:
+            raise StorageError(f"{what} {path} has {free / 1e6:,.1f} MB free, but this needs about "
+                               f"{need_bytes / 1e6:,.1f} MB: free space there, or write elsewhere."
+                               + (f" {fix}" if fix else ""))
+    return path
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    """``torch.save`` to a temporary file in the same folder, fsync, then rename over ``path``
+    (the file gets the mode the umask gives new files)."""
+    path = Path(path)
+    with writing(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(obj, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.chmod(tmp, file_mode())  # not mkstemp's 0600: shipped checkpoints are read by other users
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+
+ROOT_ENV = "MINARI_DATASETS_PATH"
+_RESOLVED_ROOTS: dict[str, Path] = {}
+# A path component of a dataset id: what Minari ids are made of, and nothing that climbs out.
+_ID_PART = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*\Z")
+_ID_LAST = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*-v[0-9]+\Z")
+MAX_ID_LENGTH = 200
 
 
 def minari_root() -> Path:
-    """``$MINARI_DATASETS_PATH`` or Minari's default ``~/.minari/datasets``, read at each call."""
-    return Path(os.environ.get("MINARI_DATASETS_PATH", Path.home() / ".minari" / "datasets"))
+    """``$MINARI_DATASETS_PATH`` (an empty value means the default), else Minari's default
+    ``~/.minari/datasets``; always absolute. A relative value is resolved against the working
+    folder the first time it is seen and keeps that meaning for the life of the process."""
+    raw = os.environ.get(ROOT_ENV, "")
+    if not raw.strip():
+        return Path.home().absolute() / ".minari" / "datasets"
+    if raw not in _RESOLVED_ROOTS:
+        _RESOLVED_ROOTS[raw] = Path(os.path.abspath(os.path.expanduser(raw)))
+    return _RESOLVED_ROOTS[raw]
+
+
+@contextlib.contextmanager
+def minari_env(root: Path | None = None) -> Iterator[Path]:
+    """``$MINARI_DATASETS_PATH`` set to ``root`` (default: ``minari_root()``, absolute) while Minari's own
+    functions run, which read the variable themselves (an empty or relative value breaks them)."""
+    root = Path(os.path.abspath(os.path.expanduser(root))) if root is not None else minari_root()
+    old = os.environ.get(ROOT_ENV)
+    os.environ[ROOT_ENV] = str(root)
+    try:
+        yield root
+    finally:
+        if old is None:
+            os.environ.pop(ROOT_ENV, None)
+        else:
+            os.environ[ROOT_ENV] = old
+
+
+def check_dataset_id(dataset_id: object) -> str:
+    """``dataset_id`` if it is a Minari id that stays inside the root (``namespace/.../name-vN``,
+    parts of letters, digits, '-' and '_'), else a ValueError saying what is wrong."""
+    if not isinstance(dataset_id, str):
+        raise ValueError(f"A dataset id must be a string, not {type(dataset_id).__name__} ({dataset_id!r}).")
+    parts = dataset_id.split("/")
+    bad = [p for p in parts[:-1] if not _ID_PART.match(p)]
+    if len(dataset_id) > MAX_ID_LENGTH or bad or not _ID_LAST.match(parts[-1]):
+        raise ValueError(f"Bad dataset id {dataset_id!r}: use NAMESPACE/.../NAME-vN of at most {MAX_ID_LENGTH} "
+                         "characters, each part made of letters, digits, '-' and '_' and starting with a letter or "
+                         "digit (no '.', '..', '+', spaces or empty parts), e.g. mine/hopper-mix/offline-v0.")
+    return dataset_id
 
 
 def dataset_path(dataset_id: str) -> Path:
-    return minari_root() / dataset_id
+    return minari_root() / check_dataset_id(dataset_id)
 
 
 def exists(dataset_id: str) -> bool:
@@ -82,8 +194,10 @@ def exists(dataset_id: str) -> bool:
 @contextlib.contextmanager
 def file_lock(path: Path) -> Iterator[None]:
     """An exclusive ``flock`` on ``path``: the second builder waits, then finds the work done."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as handle:
+    with writing(path.parent, "the lock of", f"Point {ROOT_ENV} at a writable folder (now {minari_root()})."):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(path, "a")
+    with handle:
         fcntl.flock(handle, fcntl.LOCK_EX)
         try:
             yield
@@ -109,10 +223,12 @@ def staging_dir(final: Path) -> Iterator[Path]:
 
 
 def clear_stale_staging(folder: Path) -> None:
-    """Remove staging folders left by killed builds (call while holding the task's lock)."""
-    if folder.is_dir():
-        for stale in folder.glob(".tmp-*"):
-            shutil.rmtree(stale, ignore_errors=True)
+    """Remove the staging folders left by killed builds anywhere under ``folder`` (datasets and
+    the transition caches inside them; call while holding the lock that covers ``folder``)."""
+    for parent, dirs, _ in os.walk(folder):
+        for name in [d for d in dirs if d.startswith(".tmp-")]:
+            shutil.rmtree(Path(parent) / name, ignore_errors=True)
+            dirs.remove(name)
 
 
 def episode_digest(observations, actions, rewards, terminations, truncations) -> str:
@@ -148,7 +264,7 @@ def write_minari_dataset(dataset_id: str, env: gym.Env, metadata: dict,
     from minari.dataset.minari_storage import MinariStorage
 
     final = dataset_path(dataset_id)
-    with staging_dir(final) as tmp:
+    with writing(final, "dataset"), staging_dir(final) as tmp:
         data = tmp / "data"
         storage = MinariStorage.new(data, observation_space=env.observation_space,
                                     action_space=env.action_space, env_spec=env.spec)
@@ -228,7 +344,10 @@ class EpisodeGroups:
         if not isinstance(link, h5py.ExternalLink):
             return self._f[f"episode_{i}"]
         if link.filename not in self._targets:
-            path = (self._folder / link.filename).resolve()
+            path = Path(os.path.normpath(self._folder / link.filename))
+            if not path.is_relative_to(minari_root()):
+                raise DatasetError(f"{self._dataset_id} episode {i} links to {path}, outside the Minari root "
+                                   f"{minari_root()}: the file is corrupt or was not written by imitate-data.")
             try:
                 self._targets[link.filename] = self._stack.enter_context(h5py.File(path, "r"))
             except (OSError, ValueError) as e:
@@ -305,7 +424,8 @@ def write_cache(dataset_id: str, arrays: dict[str, np.ndarray]) -> None:
     n = len(arrays["rewards"])
     block = np.concatenate([arrays[k].reshape(n, -1) for k in PACKED_KEYS], axis=1, dtype=np.float32)
     contents = {"transitions": block, **{k: arrays[k] for k in CACHE_FILES[1:]}}
-    with staging_dir(dataset_path(dataset_id) / CACHE_DIR) as tmp:
+    final = dataset_path(dataset_id) / CACHE_DIR
+    with writing(final, "the transition cache"), staging_dir(final) as tmp:
         files = {}
         for key, array in contents.items():
             np.save(tmp / f"{key}.npy", array)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -456,10 +457,16 @@ def test_cli_exports_imported_data(root, d4rl_dir, tmp_path, capsys):
     assert "--file: bad item 'random'" in capsys.readouterr().err
 
 
-def test_an_environment_that_cannot_be_made_says_what_to_install():
+def test_an_environment_that_cannot_be_made_says_what_to_install(monkeypatch):
+    # The entry point a spec names is never imported (data never runs code): only the registry's is.
     spec = EnvSpec(id="AdroitHandPen-v1", entry_point="no_such_robotics_package.adroit:AdroitHandPenEnv")
-    with pytest.raises(EnvironmentUnavailable, match=r"needs the module 'no_such_robotics_package'.*imitate-data\[robotics\]"):
+    with pytest.raises(EnvironmentUnavailable, match=r"AdroitHandPen-v1"):
         make_env(spec)
+    # Without gymnasium-robotics the robotics ids are not registered: the error says what to install.
+    monkeypatch.setitem(sys.modules, "gymnasium_robotics", None)
+    monkeypatch.delitem(gym.registry, "AdroitHandPen-v1", raising=False)
+    with pytest.raises(EnvironmentUnavailable, match=r"needs the module 'gymnasium_robotics'.*imitate-data\[robotics\]"):
+        make_env("AdroitHandPen-v1")
 
 
 def test_cli_builds_lists_describes_and_verifies_imported_data(fresh_root, d4rl_dir, capsys):
