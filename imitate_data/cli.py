@@ -29,17 +29,32 @@ def _recipe(args) -> tuple[Composition, compose.SplitRecipe, list[str]]:
 
 
 def cmd_list(args) -> int:
+    """Every dataset and its state; one that cannot be read is named, and the others still listed."""
+    broken: list[str] = []
     for name in list_datasets():
-        problems = compose.status(parse_name(name), args.sizes)
+        try:
+            problems = compose.status(parse_name(name), args.sizes)
+        except (storage.DatasetError, ValueError) as e:
+            broken.append(f"{name}: {e}")
+            print(f"{name:32s} broken (below)")
+            continue
         print(f"{name:32s} {'ready' if not problems else 'not built'}")
-    imported = importers.imported_compositions()
+    imported = importers.imported_compositions(broken)
     if imported:
         print("\nimported (--source):")
     for source, sizes, recipe in imported:
-        ready = not compose.splits_status(recipe)
-        print(f"{recipe.name:32s} {'ready' if ready else 'incomplete'}  --source {source}  "
-              f"({importers.namespace(source, sizes)})")
-    return 0
+        try:
+            ready = not compose.splits_status(recipe)
+        except (storage.DatasetError, ValueError) as e:
+            broken.append(f"{recipe.name} --source {source}: {e}")
+            ready = None
+        state = "ready" if ready else "incomplete" if ready is not None else "broken (below)"
+        print(f"{recipe.name:32s} {state}  --source {source}  ({importers.namespace(source, sizes)})")
+    for line in broken:
+        print(f"imitate-data: broken: {line}", file=sys.stderr)
+    if broken:
+        print("imitate-data: `imitate-data verify NAME` says how to repair each.", file=sys.stderr)
+    return 1 if broken else 0
 
 
 def cmd_build(args) -> int:
@@ -64,8 +79,8 @@ def cmd_info(args) -> int:
             "offline_transitions": len(ds.offline), "offline_episodes": ds.offline.num_episodes,
             "expert_transitions_in_offline": int(ds.offline.is_expert.sum()),
             "expert_split_transitions": len(ds.expert),
-            "ref_min_score": meta["ref_min_score"], "ref_max_score": meta["ref_max_score"],
-            "d4rl_ref_scores": [meta["d4rl_ref_min_score"], meta["d4rl_ref_max_score"]],
+            "ref_min_score": ds.ref_min_score, "ref_max_score": ds.ref_max_score,
+            "d4rl_ref_scores": [meta.get("d4rl_ref_min_score"), meta.get("d4rl_ref_max_score")],
             "content_sha256": meta["content_sha256"],
             **({"zoo": meta["imitate_data"]["zoo"]} if args.source == "zoo" else
                {"inputs": meta["imitate_data"]["inputs"], "evaluation_note": ds.evaluation_note}),
@@ -77,7 +92,7 @@ def cmd_info(args) -> int:
 
 
 def cmd_verify(args) -> int:
-    from imitate_data.verify import verify
+    from imitate_data.verify import repair, verify
 
     comp, _ = importers.composition(args.name, args.source)
     problems = verify(comp.name, args.sizes, progress=not args.quiet, source=args.source)
@@ -87,11 +102,7 @@ def cmd_verify(args) -> int:
     print(f"{comp.name}: {len(problems)} problem(s):")
     for p in problems:
         print(f"  - {p}")
-    if args.source == "zoo":
-        print(f"Rebuild with: {compose.rebuild_hint(comp.name, args.sizes)}")
-    else:
-        print(f"Import again: delete {storage.minari_root() / importers.namespace(args.source, args.sizes) / comp.task} "
-              f"and run `imitate-data build {comp.name} --source {args.source} ...` with the original data.")
+    print(f"Repair with: {repair(comp.name, problems, args.sizes, args.source)}")
     return 1
 
 

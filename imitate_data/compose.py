@@ -52,11 +52,15 @@ def task_folder(task: str, sizes: DatasetSizes) -> Path:
     return storage.minari_root() / sizes.namespace / task
 
 
-def rebuild_hint(name: str, sizes: DatasetSizes) -> str:
+def sizes_argument(sizes: DatasetSizes) -> str:
+    """`` --sizes k=v,...`` for a non-canonical variant, else ''."""
     if sizes.is_canonical:
-        return f"`imitate-data build {name} --force`"
-    custom = ",".join(f"{k}={v}" for k, v in asdict(sizes).items() if v is not None)
-    return f"`imitate-data build {name} --force --sizes {custom}`"
+        return ""
+    return " --sizes " + ",".join(f"{k}={v}" for k, v in asdict(sizes).items() if v is not None)
+
+
+def rebuild_hint(name: str, sizes: DatasetSizes) -> str:
+    return f"`imitate-data build {name} --force{sizes_argument(sizes)}`"
 
 
 def _zoo_hashes(task: str) -> dict[str, str | None]:
@@ -68,9 +72,12 @@ def _source_is_current(task: str, level: str, sizes: DatasetSizes) -> str | None
     sid = source_id(task, level, sizes)
     if not storage.exists(sid):
         return f"{sid} is not built"
-    recorded = storage.read_metadata(sid).get("imitate_data", {})
+    meta = storage.read_metadata(sid)
+    recorded = meta.get("imitate_data", {})
     if recorded.get("format") != FORMAT:
         return f"{sid} has format {recorded.get('format')}, this package reads format {FORMAT}"
+    if (problem := metadata_problem(sid, meta)) is not None:
+        return problem
     shipped = _zoo_hashes(task)
     for used in ("expert", level) if level != "random" else ("expert",):
         if shipped[used] is not None and recorded.get("zoo", {}).get(used) != shipped[used]:
@@ -116,15 +123,49 @@ def _source_checksums(rec: SplitRecipe) -> dict[str, str]:
     return {sid: storage.read_metadata(sid)["content_sha256"] for sid in (rec.offline_source, rec.expert_source)}
 
 
+def metadata_problem(sid: str, meta: dict) -> str | None:
+    """Why ``meta`` (of dataset ``sid``) must not be used: edited or damaged (``metadata_sha256``),
+    or reference scores that are missing, not finite, or max <= min. None: fine."""
+    if (problem := storage.metadata_problem(sid, meta)) is not None:
+        return problem
+    try:
+        storage.reference_scores(meta, sid)
+    except DatasetError as e:
+        return str(e)
+    return None
+
+
+def split_problem(sid: str, sources: dict[str, str], expert_source: str) -> str | None:
+    """Why split ``sid`` must be composed again (it is derived data), or None. Its reference
+    scores are those of its expert source (zoo sources of a task share theirs)."""
+    if not storage.exists(sid):
+        return f"{sid} is not built"
+    try:
+        meta = storage.read_metadata(sid)
+    except DatasetError as e:
+        return str(e)
+    if meta.get("imitate_data", {}).get("sources") != sources:
+        return f"{sid} was composed from other source data"
+    if (problem := metadata_problem(sid, meta)) is not None:
+        return problem
+    if (problem := storage.structure_problem(sid, meta)) is not None:
+        return problem
+    expert = storage.read_metadata(expert_source)
+    if storage.reference_scores(meta, sid) != storage.reference_scores(expert, expert_source):
+        return f"{sid}: its reference scores differ from those of its source {expert_source} (metadata was edited)"
+    return None
+
+
 def splits_status(rec: SplitRecipe) -> list[str]:
     """What stands between existing sources and ready splits with their caches (empty: ready)."""
     sources = _source_checksums(rec)
+    for sid in (rec.offline_source, rec.expert_source):
+        if (problem := metadata_problem(sid, storage.read_metadata(sid))) is not None:
+            return [problem]
     problems = []
     for sid in rec.split_ids.values():
-        if not storage.exists(sid):
-            problems.append(f"{sid} is not built")
-        elif storage.read_metadata(sid).get("imitate_data", {}).get("sources") != sources:
-            problems.append(f"{sid} was composed from other source data")
+        if (problem := split_problem(sid, sources, rec.expert_source)) is not None:
+            problems.append(problem)
         elif (cache := storage.cache_status(sid)) is not None:
             problems.append(f"{sid} transition cache: {cache}")
     return problems
@@ -161,15 +202,16 @@ def reference_scores(task: str, sizes: DatasetSizes, expert: policies.Policy,
     for level in ("random", "medium", "expert"):
         sid = source_id(task, level, sizes)
         if storage.exists(sid) and _source_is_current(task, level, sizes) is None:
-            meta = storage.read_metadata(sid)
-            return meta["ref_min_score"], meta["ref_max_score"]
+            return storage.reference_scores(storage.read_metadata(sid), sid)
     env = gym.make(env_id(task))
     random_policy = policies.load_policy(task, "random", env.action_space)
     low = mean_return(env, random_policy, base_seed(task, "reference", "random", sizes.seed),
                       sizes.reference_episodes, progress, desc=f"{task} ref_min_score (random)")
     high = mean_return(env, expert, base_seed(task, "reference", "expert", sizes.seed),
                        sizes.reference_episodes, progress, desc=f"{task} ref_max_score (expert)")
-    return low, high
+    return storage.reference_scores({"ref_min_score": low, "ref_max_score": high}, f"{task} reference scores",
+                                    fix=f"The expert policy of the zoo ({policies.zoo_dir()}) scores no better than "
+                                        "uniform random actions: it cannot define normalised scores.")
 
 
 def _common_metadata(task: str, sizes: DatasetSizes, ref: tuple[float, float]) -> dict:
@@ -231,8 +273,7 @@ def _expert_split_episodes(expert_id: str, steps: int) -> list[Episode]:
 
 def _compose(comp: Composition, sizes: DatasetSizes, progress: bool) -> None:
     rec = recipe(comp, sizes)
-    source_meta = storage.read_metadata(rec.offline_source)
-    ref = (source_meta["ref_min_score"], source_meta["ref_max_score"])
+    ref = storage.reference_scores(storage.read_metadata(rec.offline_source), rec.offline_source)
     compose_splits(rec, gym.make(env_id(comp.task)), {**_common_metadata(comp.task, sizes, ref),
                                                       "algorithm_name": "composition of imitate-data sources"},
                    _provenance(comp.task, sizes), progress, f"Rebuild with {rebuild_hint(comp.name, sizes)}.")
@@ -246,8 +287,9 @@ def compose_splits(rec: SplitRecipe, env: EnvLike, metadata: dict, provenance: d
     when the sources are too small."""
     sources = _source_checksums(rec)
     for split, sid in rec.split_ids.items():
-        meta = storage.read_metadata(sid) if storage.exists(sid) else None
-        if meta is None or meta.get("imitate_data", {}).get("sources") != sources:
+        # The expert split holds its own (few) episodes: checked in full, the offline split's are the sources'.
+        if (split_problem(sid, sources, rec.expert_source) is not None
+                or (split == "expert" and storage.own_episodes_problem(sid) is not None)):
             shutil.rmtree(storage.dataset_path(sid), ignore_errors=True)
             split_metadata = {**metadata, "imitate_data": {**provenance, "kind": "split", "composition": rec.name,
                                                            "split": split, "recipe": rec.as_dict(), "sources": sources}}

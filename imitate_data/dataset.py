@@ -34,13 +34,18 @@ class ImitationDataset:
         """d0: the first observation of every trajectory of the mixture (expert and offline)."""
         return self.offline.initial_observations
 
+    def _scores(self, keys: tuple[str, str] = ("ref_min_score", "ref_max_score")) -> tuple[float, float]:
+        return storage.reference_scores(self.metadata, f"{self.name} ({self.minari_ids.get('offline')})", keys,
+                                        "Its metadata is damaged: `imitate-data verify` names the command that "
+                                        "repairs it.")
+
     @property
     def ref_min_score(self) -> float:
-        return float(self.metadata["ref_min_score"])
+        return self._scores()[0]
 
     @property
     def ref_max_score(self) -> float:
-        return float(self.metadata["ref_max_score"])
+        return self._scores()[1]
 
     @property
     def source(self) -> str:
@@ -75,7 +80,7 @@ class ImitationDataset:
 
     def d4rl_normalize_score(self, returns):
         """The same on D4RL's reference scores (v2 environments), for comparison with papers."""
-        low, high = self.metadata["d4rl_ref_min_score"], self.metadata["d4rl_ref_max_score"]
+        low, high = self._scores(("d4rl_ref_min_score", "d4rl_ref_max_score"))
         return 100.0 * (np.asarray(returns, dtype=np.float64) - low) / (high - low)
 
     def minari_datasets(self) -> dict:
@@ -144,5 +149,7 @@ def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes:
 def load_splits(comp: Composition, sizes: DatasetSizes, split_ids: dict[str, str]) -> ImitationDataset:
     """The splits ``split_ids`` as they are on disk, no status checks (``load_dataset`` makes them ready first)."""
     splits = {split: Transitions(**storage.load_cache(sid)) for split, sid in split_ids.items()}
-    return ImitationDataset(comp.name, comp, sizes, splits["offline"], splits["expert"],
-                            storage.read_metadata(split_ids["offline"]), split_ids)
+    ds = ImitationDataset(comp.name, comp, sizes, splits["offline"], splits["expert"],
+                          storage.read_metadata(split_ids["offline"]), split_ids)
+    ds._scores()  # the scores that normalise every result: checked before anything trains on the data
+    return ds

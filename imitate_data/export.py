@@ -18,7 +18,8 @@ from imitate_data.registry import VERSION
 
 # Keys Minari and storage.write_minari_dataset fill in themselves for the new dataset.
 _MINARI_MANAGED = ("observation_space", "action_space", "env_spec", "eval_env_spec", "dataset_id", "total_episodes",
-                   "total_steps", "minari_version", "dataset_size", "data_format", "jpeg_encoding", "content_sha256")
+                   "total_steps", "minari_version", "dataset_size", "data_format", "jpeg_encoding", "content_sha256",
+                   "metadata_sha256")
 
 
 def export_d4rl(dataset: ImitationDataset, out_dir: Path) -> list[Path]:

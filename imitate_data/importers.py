@@ -496,23 +496,34 @@ def imported_recipe(name: str, source: str, sizes: DatasetSizes = DatasetSizes()
 
 
 def _recorded_recipe(name: str, recorded: dict, split_ids: dict[str, str]) -> compose.SplitRecipe:
-    recipe = recorded["recipe"]
-    return compose.SplitRecipe(name, recipe["offline_source"], recipe["expert_source"],
-                               recipe["expert_trajectories"], recipe["expert_split_steps"], split_ids)
+    try:
+        recipe = recorded["recipe"]
+        rec = compose.SplitRecipe(name, storage.check_dataset_id(recipe["offline_source"]),
+                                  storage.check_dataset_id(recipe["expert_source"]), recipe["expert_trajectories"],
+                                  recipe["expert_split_steps"], split_ids)
+    except (KeyError, TypeError, ValueError) as e:
+        raise DatasetError(f"{split_ids['offline']}: the recipe in its metadata.json is corrupt ({type(e).__name__}: "
+                           f"{e}); import it again.") from None
+    return rec
 
 
-def imported_compositions() -> list[tuple[str, DatasetSizes, compose.SplitRecipe]]:
-    """(source, sizes, recipe) of every import in the Minari root, one metadata read each."""
+def imported_compositions(broken: list[str] | None = None) -> list[tuple[str, DatasetSizes, compose.SplitRecipe]]:
+    """(source, sizes, recipe) of every import in the Minari root, one metadata read each; an
+    import whose metadata cannot be read is skipped, and why is appended to ``broken``."""
     found = []
     root = storage.minari_root()
     for source in SOURCES:
         for offline in sorted(root.glob(f"{NAMESPACE}-{source}*/*/*/offline-v{VERSION}/data/metadata.json")):
-            recorded = storage.read_metadata(offline.parent.parent.relative_to(root).as_posix()).get("imitate_data", {})
-            if recorded.get("kind") == "split" and recorded.get("source") == source:
-                sizes = DatasetSizes(**recorded["sizes"])
-                comp, _ = composition(recorded["composition"], source)
-                split_ids = _split_ids(namespace(source, sizes), comp)
-                found.append((source, sizes, _recorded_recipe(comp.name, recorded, split_ids)))
+            try:
+                recorded = storage.read_metadata(offline.parent.parent.relative_to(root).as_posix()).get("imitate_data", {})
+                if recorded.get("kind") == "split" and recorded.get("source") == source:
+                    sizes = DatasetSizes(**recorded["sizes"])
+                    comp, _ = composition(recorded["composition"], source)
+                    split_ids = _split_ids(namespace(source, sizes), comp)
+                    found.append((source, sizes, _recorded_recipe(comp.name, recorded, split_ids)))
+            except (DatasetError, ValueError, KeyError, TypeError) as e:
+                if broken is not None:
+                    broken.append(f"{offline}: {e}")
     return found
 
 
@@ -573,9 +584,12 @@ def _source_problem(p: _Plan, level: str) -> str | None:
     sid, inp = p.source_ids[level], p.inputs[level]
     if not storage.exists(sid):
         return f"{sid} is not imported"
-    recorded = storage.read_metadata(sid).get("imitate_data", {})
+    meta = storage.read_metadata(sid)
+    recorded = meta.get("imitate_data", {})
     if recorded.get("format") != FORMAT:
         return f"{sid} has import format {recorded.get('format')}, this package writes {FORMAT}"
+    if (problem := compose.metadata_problem(sid, meta)) is not None:
+        return problem
     if not _same_files(recorded.get("inputs", []), inp.files):
         return f"{sid} was imported from other data than {inp.label} (sha256 differs)"
     return None
@@ -684,10 +698,13 @@ def build(p: _Plan, progress: bool = True) -> None:
         if p.expert_level in loaded:
             expert = loaded[p.expert_level]
             ref, how = _reference(p, expert, progress)
+            storage.reference_scores({"ref_min_score": ref[0], "ref_max_score": ref[1]}, p.inputs[p.expert_level].label,
+                                     fix=f"(ref_min_score: {how['ref_min_score']}; ref_max_score: "
+                                         f"{how['ref_max_score']}.) Nothing was imported.")
             note, approximate = _evaluation_note(p, _env_name(p, expert.spaces))
         else:  # measured once, when the expert data was imported
             recorded = storage.read_metadata(expert_id)
-            ref, how = (recorded["ref_min_score"], recorded["ref_max_score"]), recorded["imitate_data"]["reference_scores"]
+            ref, how = storage.reference_scores(recorded, expert_id), recorded["imitate_data"]["reference_scores"]
             note, approximate = recorded["imitate_data"]["evaluation_note"], recorded["imitate_data"]["approximate_scores"]
         common = {"format": FORMAT, "package_version": compose.package_version(), "source": p.source,
                   "task": p.comp.task, "sizes": asdict(p.sizes), "evaluation_note": note,

@@ -22,6 +22,7 @@ import errno
 import fcntl
 import hashlib
 import json
+import math
 import os
 import re
 import shutil
@@ -294,16 +295,76 @@ def write_minari_dataset(dataset_id: str, env: gym.Env, metadata: dict,
             "content_sha256": content_digest(digests),
         })
         storage.update_metadata({"dataset_size": storage.get_size()})
+        written = json.loads((data / "metadata.json").read_text())  # the values as JSON gives them back
+        storage.update_metadata({"metadata_sha256": metadata_digest(written)})
+
+
+# The metadata that decides results (what the data is, its spaces and environment, the
+# reference scores that normalise every score, the recipe and provenance): covered by
+# ``metadata_sha256``, checked wherever a dataset is used. Datasets written before this
+# checksum existed have none; their scores are still validated and compared with their sources'.
+METADATA_CHECKED = ("dataset_id", "total_episodes", "total_steps", "content_sha256", "observation_space",
+                    "action_space", "env_spec", "ref_min_score", "ref_max_score", "d4rl_ref_min_score",
+                    "d4rl_ref_max_score", "num_episodes_average_score", "imitate_data")
+_REQUIRED = {"content_sha256": str, "total_steps": int, "total_episodes": int}
+
+
+def metadata_digest(metadata: dict) -> str:
+    """sha256 of the ``METADATA_CHECKED`` entries (a deleted entry changes it too)."""
+    picked = {key: metadata[key] for key in METADATA_CHECKED if key in metadata}
+    return hashlib.sha256(json.dumps(picked, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def metadata_problem(dataset_id: str, metadata: dict) -> str | None:
+    """None if the checked metadata matches its ``metadata_sha256`` (or predates it), else why not."""
+    recorded = metadata.get("metadata_sha256")
+    if recorded is None:
+        return None
+    if recorded != metadata_digest(metadata):
+        return (f"{dataset_id}: metadata.json was edited or damaged (its reference scores, spaces, environment "
+                "or recipe no longer match its metadata_sha256)")
+    return None
 
 
 def read_metadata(dataset_id: str) -> dict:
     path = dataset_path(dataset_id) / "data" / "metadata.json"
     try:
-        return json.loads(path.read_text())
+        metadata = json.loads(path.read_text())
     except FileNotFoundError:
         raise DatasetError(f"{dataset_id} is not built ({path} is missing).") from None
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path} is corrupt ({e}).") from None
+    except OSError as e:
+        raise DatasetError(f"{path} cannot be read ({e}).") from None
+    if not isinstance(metadata, dict):
+        raise DatasetError(f"{path} is corrupt: it holds a JSON {type(metadata).__name__}, not an object.")
+    for key, kind in _REQUIRED.items():
+        value = metadata.get(key)
+        if isinstance(value, bool) or not isinstance(value, kind):
+            what = "is missing" if key not in metadata else f"is {value!r}, not a {kind.__name__}"
+            raise DatasetError(f"{path} is corrupt: {key} {what}.")
+    if not isinstance(metadata.get("imitate_data", {}), dict):
+        raise DatasetError(f"{path} is corrupt: imitate_data is not an object.")
+    return metadata
+
+
+def reference_scores(metadata: dict, where: str, keys: tuple[str, str] = ("ref_min_score", "ref_max_score"),
+                     fix: str = "") -> tuple[float, float]:
+    """``metadata``'s (min, max) reference scores, checked: both present, finite, max > min
+    (else every normalised score would be infinite, NaN or inverted)."""
+    fix = f" {fix}" if fix else ""
+    values = []
+    for key in keys:
+        if key not in metadata:
+            raise DatasetError(f"{where}: its metadata has no {key}, which normalises every score.{fix}")
+        value = metadata[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise DatasetError(f"{where}: {key} is {value!r}, not a finite number.{fix}")
+        values.append(float(value))
+    if not values[1] > values[0]:
+        raise DatasetError(f"{where}: {keys[1]} ({values[1]}) must exceed {keys[0]} ({values[0]}), or normalised "
+                           f"scores are infinite or inverted.{fix}")
+    return values[0], values[1]
 
 
 def episode_attrs(dataset_id: str) -> list[dict]:
@@ -325,6 +386,36 @@ def open_hdf5(dataset_id: str) -> Iterator[h5py.File]:
 
 def read_episode(group: h5py.Group) -> dict[str, np.ndarray]:
     return {key: group[key][()] for key in EPISODE_KEYS}
+
+
+def structure_problem(dataset_id: str, metadata: dict) -> str | None:
+    """Cheap (no episode is read, no link followed): the HDF5 file opens and holds the episodes
+    its metadata counts. None: fine."""
+    try:
+        with open_hdf5(dataset_id) as f:
+            n = len(f)
+    except DatasetError as e:
+        return str(e)
+    if n != metadata["total_episodes"]:
+        return f"{dataset_id}: {n} episodes, metadata says {metadata['total_episodes']}"
+    return None
+
+
+def own_episodes_problem(dataset_id: str) -> str | None:
+    """The episodes stored in the file itself (not links to a source) against their sha256: the
+    check of a small split such as the expert split. None: fine."""
+    try:
+        with open_hdf5(dataset_id) as f:
+            for i in range(len(f)):
+                if isinstance(f.get(f"episode_{i}", getlink=True), h5py.ExternalLink):
+                    continue
+                group = f[f"episode_{i}"]
+                episode = read_episode(group)
+                if episode_digest(*(episode[key] for key in EPISODE_KEYS)) != group.attrs.get("sha256"):
+                    return f"{dataset_id} episode {i}: data does not match its sha256"
+    except (DatasetError, KeyError, OSError) as e:
+        return f"{dataset_id}: unreadable ({e})"
+    return None
 
 
 class EpisodeGroups:
@@ -383,10 +474,14 @@ def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
             "initial_observations": np.empty((n_episodes, obs_dim), np.float32),
         }
         t = 0
+        digests, damaged = [], None  # the Minari files are checked as they are read (a few % of the pass)
         for i in tqdm(range(n_episodes), desc=f"flatten {dataset_id}", disable=not progress,
                       leave=False, dynamic_ncols=True):
             episode_group = groups[i]
             episode = read_episode(episode_group)
+            digests.append(episode_digest(*(episode[key] for key in EPISODE_KEYS)))
+            if damaged is None and digests[-1] != episode_group.attrs.get("sha256"):
+                damaged = i
             steps = len(episode["rewards"])
             if t + steps > n:
                 raise DatasetError(f"{dataset_id}: episodes hold more steps than total_steps={n}.")
@@ -406,6 +501,12 @@ def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
         if not np.isfinite(out[key]).all():
             bad = int(np.flatnonzero(~np.isfinite(out[key]).reshape(n, -1).all(1))[0])
             raise DatasetError(f"{dataset_id}: {key} holds NaN or inf (first at transition {bad}).")
+    if damaged is not None or content_digest(digests) != metadata["content_sha256"]:
+        where = f"episode {damaged} does not match its sha256" if damaged is not None else \
+            "its episodes do not match its content_sha256"
+        raise DatasetError(f"{dataset_id}: {where}: the Minari data is damaged. `imitate-data verify "
+                           f"{metadata.get('imitate_data', {}).get('composition', 'NAME')}` names what and how to "
+                           "repair it.")
     return out
 
 
@@ -419,7 +520,7 @@ def sha256_file(path: Path) -> str:
 
 def write_cache(dataset_id: str, arrays: dict[str, np.ndarray]) -> None:
     """Store flat arrays as ``.npy`` files beside the Minari data, with a manifest naming the
-    dataset checksum they were made from and a sha256 per file."""
+    dataset checksum they were made from and a sha256 per file (and the verified stamp)."""
     content_sha256 = read_metadata(dataset_id)["content_sha256"]
     n = len(arrays["rewards"])
     block = np.concatenate([arrays[k].reshape(n, -1) for k in PACKED_KEYS], axis=1, dtype=np.float32)
@@ -433,39 +534,128 @@ def write_cache(dataset_id: str, arrays: dict[str, np.ndarray]) -> None:
                           "sha256": sha256_file(tmp / f"{key}.npy")}
         manifest = {"format": CACHE_FORMAT, "content_sha256": content_sha256, "files": files}
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    # Hashed as they were written (under the builder's lock): stamp them as verified.
+    text = (final / "manifest.json").read_text()
+    _record_verified(final, _stamp(final, text, [f"{key}.npy" for key in files]))
 
 
-def cache_status(dataset_id: str) -> str | None:
-    """None if the cache matches the dataset, else why not (cheap: no file is hashed)."""
-    folder = dataset_path(dataset_id) / CACHE_DIR
+# --- integrity of the transition cache on load -----------------------------------------------
+# Hashing the cache at every load would cost about as much as reading it (a 1.2M-transition
+# Hopper cache is 125 MB, Ant's 1 GB); instead each file's sha256 is checked once and a stamp
+# records the (inode, size, mtime, ctime) it had then. Any write to a file, a copy, or an
+# mtime set back by hand changes the key (ctime cannot be set), and the next load hashes the
+# files again. See benchmarks/bench_load.py for both costs.
+STAMP_FILE = "verified.json"
+_VERIFIED: dict[str, dict] = {}  # cache folder -> stamp, checked in this process (read-only roots)
+
+
+def _file_key(path: Path) -> list[int]:
+    st = path.stat()
+    return [st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+
+
+def _stamp(folder: Path, manifest_text: str, names: list[str]) -> dict:
+    return {"manifest_sha256": hashlib.sha256(manifest_text.encode()).hexdigest(),
+            "files": {name: _file_key(folder / name) for name in names}}
+
+
+def _record_verified(folder: Path, stamp: dict) -> None:
+    _VERIFIED[str(folder)] = stamp
+    tmp = None
+    try:  # best effort: a read-only root keeps the check in this process only
+        fd, tmp = tempfile.mkstemp(prefix=f".{STAMP_FILE}.", suffix=".tmp", dir=folder)
+        with os.fdopen(fd, "w") as f:
+            json.dump(stamp, f)
+        os.chmod(tmp, file_mode())
+        os.replace(tmp, folder / STAMP_FILE)
+    except OSError:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def _read_manifest(folder: Path) -> tuple[dict | None, str | None, str]:
+    """(manifest, problem, text): the manifest if it is well formed, else the problem."""
     try:
-        manifest = json.loads((folder / "manifest.json").read_text())
+        text = (folder / "manifest.json").read_text()
+        manifest = json.loads(text)
+        files = manifest["files"]
+        for key in CACHE_FILES:
+            spec = files[key]
+            np.dtype(spec["dtype"])
+            if not all(isinstance(d, int) for d in spec["shape"]) or not isinstance(spec["sha256"], str):
+                raise TypeError(f"the entry of {key} is malformed")
+        if set(files) != set(CACHE_FILES):
+            raise KeyError(sorted(set(files) ^ set(CACHE_FILES)))
     except FileNotFoundError:
-        return "missing"
-    except json.JSONDecodeError:
-        return "manifest.json is corrupt"
+        return None, "missing", ""
+    except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError) as e:
+        return None, f"manifest.json is corrupt ({type(e).__name__}: {e})", ""
+    return manifest, None, text
+
+
+def cache_status(dataset_id: str, check_files: bool = True) -> str | None:
+    """None if the cache matches the dataset, else why not. ``check_files``: also check the
+    files' sha256 (once; then only their stat key, see ``STAMP_FILE``)."""
+    folder = dataset_path(dataset_id) / CACHE_DIR
+    manifest, problem, text = _read_manifest(folder)
+    if problem is not None:
+        return problem
     if manifest.get("format") != CACHE_FORMAT:
         return f"cache format {manifest.get('format')} != {CACHE_FORMAT}"
     if manifest.get("content_sha256") != read_metadata(dataset_id)["content_sha256"]:
         return "made from other data (checksum differs)"
     for key, spec in manifest["files"].items():
         path = folder / f"{key}.npy"
-        if not path.exists():
+        if not path.is_file():
             return f"{path.name} is missing"
         expected = np.dtype(spec["dtype"]).itemsize * int(np.prod(spec["shape"]))
         if path.stat().st_size < expected:
             return f"{path.name} is truncated ({path.stat().st_size} < {expected} bytes)"
+    if not check_files:
+        return None
+    names = [f"{key}.npy" for key in CACHE_FILES]
+    current = _stamp(folder, text, names)
+    if _VERIFIED.get(str(folder)) == current:
+        return None
+    try:
+        recorded = json.loads((folder / STAMP_FILE).read_text())
+    except (OSError, ValueError):
+        recorded = None
+    if recorded == current:
+        _VERIFIED[str(folder)] = current
+        return None
+    for key, spec in manifest["files"].items():
+        if sha256_file(folder / f"{key}.npy") != spec["sha256"]:
+            return f"{key}.npy does not match its sha256 (damaged or edited since it was written)"
+    if _stamp(folder, text, names) == current:  # unchanged while it was hashed
+        _record_verified(folder, current)
     return None
 
 
+def cache_fix(dataset_id: str) -> str:
+    """How to remake a damaged cache: it is derived from the (verified) Minari files."""
+    name = read_metadata(dataset_id).get("imitate_data", {}).get("composition", "NAME")
+    return (f"The cache is derived data: load_dataset(..., build=True) or `imitate-data build {name}` (with the "
+            "--sizes/--source the dataset was built with) remakes it from the Minari files.")
+
+
 def load_cache(dataset_id: str) -> dict[str, np.ndarray]:
-    """Memory-map the cache (call after ``cache_status`` returned None)."""
+    """Memory-map the cache, after checking it (``cache_status``; cheap once verified)."""
     folder = dataset_path(dataset_id) / CACHE_DIR
+    problem = cache_status(dataset_id)
+    if problem is not None:
+        raise DatasetError(f"{dataset_id} transition cache: {problem}. {cache_fix(dataset_id)}")
+    specs = json.loads((folder / "manifest.json").read_text())["files"]
     try:
         # Plain ndarray views of the maps: indexing a np.memmap subclass costs more per batch.
         arrays = {key: np.load(folder / f"{key}.npy", mmap_mode="r").view(np.ndarray) for key in CACHE_FILES}
-    except (ValueError, OSError) as e:
-        raise DatasetError(f"{folder} is corrupt ({e}).") from None
+    except Exception as e:  # noqa: BLE001 - a damaged .npy header raises ValueError, SyntaxError, TokenError...
+        raise DatasetError(f"{folder} is corrupt ({type(e).__name__}: {e}). {cache_fix(dataset_id)}") from None
+    for key, array in arrays.items():
+        if list(array.shape) != list(specs[key]["shape"]) or str(array.dtype) != specs[key]["dtype"]:
+            raise DatasetError(f"{folder / key}.npy holds {array.dtype} {array.shape}, its manifest says "
+                               f"{specs[key]['dtype']} {tuple(specs[key]['shape'])}. {cache_fix(dataset_id)}")
     block = arrays.pop("transitions")
     obs_dim = arrays["initial_observations"].shape[1]
     act_dim = block.shape[1] - 2 * obs_dim - 1
@@ -477,9 +667,9 @@ def load_cache(dataset_id: str) -> dict[str, np.ndarray]:
 
 
 def verify_cache_files(dataset_id: str) -> list[str]:
-    """Hash every cache file against its manifest; returns the problems found."""
+    """Hash every cache file against its manifest (whatever the stamp says); returns the problems found."""
     folder = dataset_path(dataset_id) / CACHE_DIR
-    status = cache_status(dataset_id)
+    status = cache_status(dataset_id, check_files=False)
     if status is not None:
         return [f"transition cache: {status}"]
     manifest = json.loads((folder / "manifest.json").read_text())

@@ -27,9 +27,11 @@ def verify_minari_dataset(dataset_id: str, progress: bool = False) -> list[str]:
     try:
         metadata = storage.read_metadata(dataset_id)
         spaces = MinariStorage.read(storage.dataset_path(dataset_id) / "data")
-    except (storage.DatasetError, ValueError, KeyError) as e:
+    except (storage.DatasetError, ValueError, KeyError, TypeError) as e:
         return [f"{dataset_id}: metadata unreadable ({e})"]
     problems: list[str] = []
+    if "imitate_data" in metadata and (problem := compose.metadata_problem(dataset_id, metadata)) is not None:
+        problems.append(problem)  # edited reference scores, spaces, env spec or recipe
     digests: list[str] = []
     steps = 0
     try:
@@ -88,7 +90,39 @@ def verify(name: str, sizes: DatasetSizes = DatasetSizes(), progress: bool = Tru
         return [f"{sid} is not built" for sid in missing]
     problems = [p for sid in ids for p in verify_minari_dataset(sid, progress)]
     # Zoo data is also checked against the shipped policies; imports have no inputs here to compare.
-    problems += compose.status(comp, sizes) if source == "zoo" else compose.splits_status(recipe)
+    try:
+        problems += compose.status(comp, sizes) if source == "zoo" else compose.splits_status(recipe)
+    except (storage.DatasetError, ValueError) as e:
+        problems.append(str(e))
     for sid in recipe.split_ids.values():
-        problems += [f"{sid}: {p}" for p in storage.verify_cache_files(sid)]
+        try:
+            problems += [f"{sid}: {p}" for p in storage.verify_cache_files(sid)]
+        except (storage.DatasetError, ValueError) as e:
+            problems.append(f"{sid}: {e}")
     return sorted(set(problems), key=problems.index)
+
+
+def repair(name: str, problems: list[str], sizes: DatasetSizes = DatasetSizes(), source: str = "zoo") -> str:
+    """The cheapest command that repairs ``problems`` (from ``verify``). Sources are the authority:
+    only re-recording them (zoo: ``--force``) or importing them again repairs them. Splits and
+    their caches are derived from the sources: a plain build composes whatever is wrong again."""
+    comp = importers.composition(name, source)[0]
+    try:
+        recipe = compose.recipe(comp, sizes) if source == "zoo" else importers.imported_recipe(name, source, sizes)
+        sources = [recipe.offline_source, recipe.expert_source]
+        damaged = [sid for sid in sources if any(p.startswith(sid) for p in problems)]
+    except (storage.DatasetError, ValueError):  # the import's own record is unreadable
+        sources, damaged = None, [None]
+    sizes_arg = compose.sizes_argument(sizes)
+    if source == "zoo":
+        if damaged:
+            return (f"`imitate-data build {comp.name} --force{sizes_arg}` (re-records the sources: "
+                    f"{', '.join(damaged)} is damaged or stale)")
+        return f"`imitate-data build {comp.name}{sizes_arg}` (composes the splits and their caches again)"
+    inputs = "--d4rl-dir FOLDER (or --file LEVEL=PATH ...)" if source == "d4rl" else "[--download]"
+    build = f"`imitate-data build {comp.name} --source {source} {inputs}{sizes_arg}`"
+    if damaged:
+        folders = ([storage.dataset_path(sid) for sid in damaged] if sources is not None
+                   else [storage.minari_root() / importers.namespace(source, sizes) / comp.task])
+        return f"delete {', '.join(map(str, folders))}, then {build} with the original data"
+    return f"{build} (composes the splits and their caches again)"

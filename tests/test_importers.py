@@ -344,14 +344,17 @@ def episodes(rng, n: int, steps: int, obs_dim: int, act_dim: int, end: str = "tr
 def test_minari_mujoco_with_measured_reference_scores(fresh_root):
     rng = np.random.default_rng(0)
     spec = gym.spec("Hopper-v5")
-    write_minari("mujoco/hopper/expert-v0", episodes(rng, 205, 6, 11, 3), box(11), box(3, 1), spec)
+    expert = episodes(rng, 205, 6, 11, 3)
+    for e in expert:  # an expert above random actions (reference scores need max > min)
+        e["rewards"] = e["rewards"] + 100.0
+    write_minari("mujoco/hopper/expert-v0", expert, box(11), box(3, 1), spec)
     write_minari("mujoco/hopper/simple-v0", episodes(rng, 4, 20, 11, 3, "terminations"), box(11), box(3, 1), spec)
     ds = load_dataset("hopper-random+expert", source="minari", progress=False)
     assert ds.offline.num_episodes == 204 and int(ds.offline.is_expert.sum()) == 1200 and len(ds.expert) == 1000
     assert int(ds.offline.terminals.sum()) == 4
     how = ds.metadata["imitate_data"]["reference_scores"]
     assert how["ref_min_score"].startswith("measured") and "mujoco/hopper/expert-v0" in how["ref_max_score"]
-    expert_returns = [e["rewards"].astype(np.float32).sum(dtype=np.float64) for e in episodes(np.random.default_rng(0), 205, 6, 11, 3)]
+    expert_returns = [e["rewards"].astype(np.float32).sum(dtype=np.float64) for e in expert]
     assert ds.ref_max_score == pytest.approx(np.mean(expert_returns), rel=1e-5)
     assert 0 < ds.ref_min_score < 100  # uniform random actions on Hopper-v5 fall within ~20 steps
     assert ds.source == "minari" and not ds.approximate_scores and "simple-v0" in ds.evaluation_note

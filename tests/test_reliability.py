@@ -186,3 +186,154 @@ def test_relative_and_empty_minari_root(tmp_path, monkeypatch):
     assert storage.minari_root() == tmp_path / "home" / ".minari" / "datasets"
     with storage.minari_env():
         assert minari.list_local_datasets() == {}
+
+
+# --- the transition cache is checked where it is used --------------------------------------------
+
+def _cache(split: str = "offline") -> Path:
+    return storage.dataset_path(COMP.split_id(split, SMALL)) / storage.CACHE_DIR
+
+
+def _flip(path: Path, offset: int) -> None:
+    with open(path, "r+b") as f:
+        f.seek(offset)
+        byte = f.read(1)
+        f.seek(offset)
+        f.write(bytes([byte[0] ^ 0x10]))
+
+
+@pytest.mark.parametrize("damage", ["transitions data", "is_expert data", "header edited", "header broken"])
+def test_a_damaged_cache_is_caught_on_load_and_rebuilt(damage, copy_root, small_dataset):
+    path = _cache() / ("is_expert.npy" if damage == "is_expert data" else "transitions.npy")
+    if damage.endswith("data"):
+        _flip(path, path.stat().st_size - 7)
+    else:
+        raw = path.read_bytes()
+        n = len(small_dataset.offline)
+        head = raw[:128].replace(f"({n}, ".encode(), f"({n - 1}, ".encode()) if damage == "header edited" \
+            else raw[:128].replace(b"False", b"Fa(((")  # np.load raised a raw tokenize.TokenError here
+        assert len(head) == 128 and head != raw[:128]
+        path.write_bytes(head + raw[128:])
+    with pytest.raises(DatasetError, match=rf"{path.name} does not match its sha256.*imitate-data build hopper-random"):
+        load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    ds = load_dataset("hopper-random+expert", sizes=SMALL, progress=False)  # build=True remakes it
+    np.testing.assert_array_equal(ds.offline.observations, small_dataset.offline.observations)
+    np.testing.assert_array_equal(ds.offline.is_expert, small_dataset.offline.is_expert)
+
+
+def test_a_verified_cache_is_not_hashed_again_until_it_changes(copy_root, monkeypatch):
+    load_dataset("hopper-random+expert", sizes=SMALL, build=False)  # the copy: new inodes, so hashed once
+    assert (_cache() / storage.STAMP_FILE).is_file()
+    hashed = []
+    real = storage.sha256_file
+    monkeypatch.setattr(storage, "sha256_file", lambda p: hashed.append(Path(p).name) or real(p))
+    storage._VERIFIED.clear()  # as a new process: only the stamp on disk
+    load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    assert hashed == []
+    # A write that restores the mtime by hand still changes the ctime: the next load hashes again.
+    path = _cache() / "terminals.npy"
+    stat = path.stat()
+    _flip(path, stat.st_size - 1)
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    with pytest.raises(DatasetError, match="terminals.npy does not match its sha256"):
+        load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    assert "terminals.npy" in hashed
+
+
+def test_the_minari_files_are_verified_when_the_cache_is_rebuilt(copy_root):
+    sid = source_id("hopper", "random", SMALL)
+    with h5py.File(storage.dataset_path(sid) / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_3/rewards"][0] += 1.0
+    shutil.rmtree(_cache())
+    with pytest.raises(DatasetError, match=r"episode \d+ does not match its sha256.*imitate-data verify"):
+        load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+
+
+def test_stale_staging_folders_of_caches_and_datasets_are_cleared(copy_root):
+    stale = [_cache().parent / ".tmp-transitions-123-dead", _cache().parent.parent / ".tmp-offline-v0-9-dead"]
+    for folder in stale:
+        (folder / "data").mkdir(parents=True)
+    shutil.rmtree(_cache("expert"))  # something to build, so that the build takes the task's lock
+    load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+    assert not any(folder.exists() for folder in stale)
+
+
+# --- metadata that decides results is checksummed and validated ----------------------------------
+
+def _edit_metadata(sid: str, keep_checksum: bool = True, **changes) -> None:
+    path = storage.dataset_path(sid) / "data" / "metadata.json"
+    meta = json.loads(path.read_text())
+    for key, value in changes.items():
+        if value is None:
+            del meta[key]
+        else:
+            meta[key] = value
+    if not keep_checksum:  # as a dataset written before metadata_sha256 existed
+        del meta["metadata_sha256"]
+    path.write_text(json.dumps(meta))
+
+
+def test_edited_reference_scores_are_caught_by_load_and_verify(copy_root, small_dataset, capsys):
+    split = COMP.split_id("offline", SMALL)
+    _edit_metadata(split, ref_max_score=small_dataset.ref_max_score * 2)
+    with pytest.raises(DatasetError, match="metadata.json was edited or damaged"):
+        load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    assert any("edited or damaged" in p for p in verify("hopper-random+expert", SMALL, progress=False))
+    assert data_cli(["verify", "hopper-random+expert", "--sizes", SIZES, "--quiet"]) == 1
+    out = capsys.readouterr().out
+    assert "Repair with: `imitate-data build hopper-random+expert --sizes" in out and "--force" not in out
+    assert data_cli(["build", "hopper-random+expert", "--sizes", SIZES, "--quiet"]) == 0  # that repairs it
+    assert load_dataset("hopper-random+expert", sizes=SMALL, build=False).ref_max_score == small_dataset.ref_max_score
+    # In a source (the authority) only re-recording repairs it.
+    _edit_metadata(source_id("hopper", "expert", SMALL), ref_min_score=-1e9)
+    with pytest.raises(DatasetError, match="edited or damaged.*--force"):
+        load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+    assert data_cli(["verify", "hopper-random+expert", "--sizes", SIZES, "--quiet"]) == 1
+    assert "Repair with: `imitate-data build hopper-random+expert --force --sizes" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"ref_max_score": "same"}, "must exceed ref_min_score"),
+    ({"ref_min_score": None}, "has no ref_min_score"),
+    ({"ref_max_score": float("inf")}, "not a finite number"),
+    ({"ref_max_score": "high"}, "not a finite number"),
+])
+def test_scores_are_validated_also_without_a_checksum(change, message, copy_root, small_dataset):
+    """Datasets written before metadata_sha256 existed: the scores themselves are checked."""
+    if change.get("ref_max_score") == "same":
+        change = {"ref_max_score": small_dataset.ref_min_score}
+    for sid in [source_id("hopper", lvl, SMALL) for lvl in ("random", "expert")] + list(small_dataset.minari_ids.values()):
+        _edit_metadata(sid, keep_checksum=False, **change)
+    with pytest.raises(DatasetError, match=message):
+        load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    broken = dataclasses.replace(small_dataset, metadata={**small_dataset.metadata, **{k: v for k, v in change.items()
+                                                                                        if v is not None}})
+    if change.get("ref_min_score", 0) is None:
+        broken.metadata.pop("ref_min_score")
+    with pytest.raises(DatasetError, match=message):
+        broken.normalize_score(100.0)
+
+
+def test_a_split_whose_scores_differ_from_its_source_is_composed_again(copy_root, small_dataset):
+    split = COMP.split_id("expert", SMALL)
+    _edit_metadata(split, keep_checksum=False, ref_max_score=small_dataset.ref_max_score + 1)
+    ds = load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+    assert storage.read_metadata(split)["ref_max_score"] == small_dataset.ref_max_score == ds.ref_max_score
+    assert "metadata_sha256" in storage.read_metadata(split)
+
+
+@pytest.mark.parametrize("garbage", ["{broken", "[]", "{}", '{"content_sha256": 3, "total_steps": 1, "total_episodes": 1}'])
+def test_one_corrupt_metadata_json_does_not_stop_list_or_info(garbage, copy_root, capsys):
+    path = storage.dataset_path(source_id("hopper", "expert", SMALL)) / "data" / "metadata.json"
+    path.write_text(garbage)
+    assert data_cli(["list", "--sizes", SIZES]) == 1
+    out, err = capsys.readouterr()
+    lines = out.strip().splitlines()
+    assert len(lines) == 12 and sum("broken" in line for line in lines) == 3  # the hopper compositions
+    assert all("not built" in line for line in lines if not line.startswith("hopper"))
+    assert str(path) in err
+    assert data_cli(["info", "hopper-random+expert", "--sizes", SIZES]) == 2
+    assert str(path) in capsys.readouterr().err
+    assert data_cli(["info", "walker2d-random+expert", "--sizes", SIZES]) == 0
+    problems = verify("hopper-random+expert", SMALL, progress=False)
+    assert any(str(path) in p for p in problems)
