@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args.sizes = DatasetSizes.parse(args.sizes)
         return args.func(args)
-    except (ValueError, storage.DatasetError, FileNotFoundError) as e:
+    except (ValueError, storage.DatasetError, FileNotFoundError, importers.EnvironmentUnavailable) as e:
         print(f"imitate-data: error: {e}", file=sys.stderr)
         return 2
 

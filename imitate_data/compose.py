@@ -18,8 +18,8 @@ from gymnasium.envs.registration import EnvSpec
 
 from imitate_data import policies, storage
 from imitate_data.collect import Episode, base_seed, collect, mean_return
-from imitate_data.registry import (D4RL_REF_SCORES, Composition, DatasetSizes, env_id, parse_name,
-                                   source_id)
+from imitate_data.registry import (D4RL_REF_SCORES, MAX_EPISODE_STEPS, Composition, DatasetSizes, env_id,
+                                   parse_name, source_id)
 from imitate_data.storage import DatasetError, EpisodeLink
 
 FORMAT = 0
@@ -89,7 +89,7 @@ def status(comp: Composition, sizes: DatasetSizes) -> list[str]:
     """What stands between ``comp`` and a ready-to-load dataset (empty: ready)."""
     problems = [p for level in (comp.offline_level, "expert")
                 if (p := _source_is_current(comp.task, level, sizes)) is not None]
-    return problems or splits_status(recipe(comp, sizes))
+    return problems or splits_status(recipe(comp, sizes), check_sources=False)
 
 
 @dataclass(frozen=True)
@@ -119,10 +119,6 @@ def recipe(comp: Composition, sizes: DatasetSizes) -> SplitRecipe:
                        sizes.expert_split_steps, {split: comp.split_id(split, sizes) for split in ("offline", "expert")})
 
 
-def _source_checksums(rec: SplitRecipe) -> dict[str, str]:
-    return {sid: storage.read_metadata(sid)["content_sha256"] for sid in (rec.offline_source, rec.expert_source)}
-
-
 def metadata_problem(sid: str, meta: dict) -> str | None:
     """Why ``meta`` (of dataset ``sid``) must not be used: edited or damaged (``metadata_sha256``),
     or reference scores that are missing, not finite, or max <= min. None: fine."""
@@ -135,9 +131,11 @@ def metadata_problem(sid: str, meta: dict) -> str | None:
     return None
 
 
-def split_problem(sid: str, sources: dict[str, str], expert_source: str) -> str | None:
+def split_problem(sid: str, sources: dict[str, str], expert_source: str, expert_scores: tuple[float, float],
+                  files: bool = False) -> str | None:
     """Why split ``sid`` must be composed again (it is derived data), or None. Its reference
-    scores are those of its expert source (zoo sources of a task share theirs)."""
+    scores are those of its expert source (zoo sources of a task share theirs). ``files``: also
+    open its HDF5 file (a build does; a load reads only the verified cache)."""
     if not storage.exists(sid):
         return f"{sid} is not built"
     try:
@@ -148,23 +146,30 @@ def split_problem(sid: str, sources: dict[str, str], expert_source: str) -> str 
         return f"{sid} was composed from other source data"
     if (problem := metadata_problem(sid, meta)) is not None:
         return problem
-    if (problem := storage.structure_problem(sid, meta)) is not None:
-        return problem
-    expert = storage.read_metadata(expert_source)
-    if storage.reference_scores(meta, sid) != storage.reference_scores(expert, expert_source):
+    if storage.reference_scores(meta, sid) != expert_scores:
         return f"{sid}: its reference scores differ from those of its source {expert_source} (metadata was edited)"
+    if files and (problem := storage.structure_problem(sid, meta)) is not None:
+        return problem
     return None
 
 
-def splits_status(rec: SplitRecipe) -> list[str]:
-    """What stands between existing sources and ready splits with their caches (empty: ready)."""
-    sources = _source_checksums(rec)
-    for sid in (rec.offline_source, rec.expert_source):
-        if (problem := metadata_problem(sid, storage.read_metadata(sid))) is not None:
-            return [problem]
-    problems = []
+def _sources(rec: SplitRecipe, check: bool) -> tuple[dict[str, str], tuple[float, float], list[str]]:
+    """(content checksums of the sources, the expert source's reference scores, problems of the
+    sources' metadata if ``check``)."""
+    metas = {sid: storage.read_metadata(sid) for sid in (rec.offline_source, rec.expert_source)}
+    problems = [p for sid, meta in metas.items() if check and (p := metadata_problem(sid, meta)) is not None]
+    scores = (0.0, 0.0) if problems else storage.reference_scores(metas[rec.expert_source], rec.expert_source)
+    return {sid: meta["content_sha256"] for sid, meta in metas.items()}, scores, problems
+
+
+def splits_status(rec: SplitRecipe, check_sources: bool = True) -> list[str]:
+    """What stands between existing sources and ready splits with their caches (empty: ready).
+    ``check_sources=False``: the sources' metadata was checked already (``status``)."""
+    sources, scores, problems = _sources(rec, check_sources)
+    if problems:
+        return problems
     for sid in rec.split_ids.values():
-        if (problem := split_problem(sid, sources, rec.expert_source)) is not None:
+        if (problem := split_problem(sid, sources, rec.expert_source, scores)) is not None:
             problems.append(problem)
         elif (cache := storage.cache_status(sid)) is not None:
             problems.append(f"{sid} transition cache: {cache}")
@@ -183,6 +188,9 @@ def build(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = T
         if force:
             for sid in [comp.split_id(s, sizes) for s in ("offline", "expert")] + list(comp.source_ids(sizes).values()):
                 shutil.rmtree(storage.dataset_path(sid), ignore_errors=True)
+        if status(comp, sizes):  # something to write: is there room for it? (before hours of recording)
+            storage.check_folder(folder, "the Minari root folder", bytes_needed(comp, sizes),
+                                 f"Point {storage.ROOT_ENV} at a folder with more room (now {storage.minari_root()}).")
         for level in (comp.offline_level, "expert"):
             problem = _source_is_current(comp.task, level, sizes)
             if problem is None:
@@ -192,6 +200,21 @@ def build(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = T
             _record_source(comp.task, level, sizes, zoo, progress)
         _compose(comp, sizes, progress)
     return comp
+
+
+def bytes_needed(comp: Composition, sizes: DatasetSizes) -> int:
+    """About the disk a build of ``comp`` still needs (an upper bound: expert episodes counted at
+    their time limit): sources not yet recorded, then both splits' transition caches."""
+    env = gym.make(env_id(comp.task))
+    obs, act = env.observation_space.shape[0], env.action_space.shape[0]
+    env.close()
+    source_row, cache_row = (obs + act + 1) * 4 + 2, (2 * obs + act + 1) * 4 + 3  # float32 fields, bool flags
+    expert_steps = sizes.expert_source_trajectories(comp.task) * MAX_EPISODE_STEPS
+    need = sum(steps * source_row for level, steps in ((comp.offline_level, sizes.offline_steps), ("expert", expert_steps))
+               if not storage.exists(source_id(comp.task, level, sizes)))
+    mixture = sizes.offline_steps + sizes.n_expert(comp.task, comp.expert_level) * MAX_EPISODE_STEPS
+    need += mixture * cache_row + sizes.expert_split_steps * (source_row + cache_row)
+    return int(need * 1.1) + (1 << 20)
 
 
 def reference_scores(task: str, sizes: DatasetSizes, expert: policies.Policy,
@@ -285,10 +308,10 @@ def compose_splits(rec: SplitRecipe, env: EnvLike, metadata: dict, provenance: d
     its transition cache. ``env`` gives the spaces and spec; ``metadata`` and ``provenance``
     (the ``imitate_data`` dict) are shared by both splits; ``fix`` tells the user what to do
     when the sources are too small."""
-    sources = _source_checksums(rec)
+    sources, scores, _ = _sources(rec, check=False)
     for split, sid in rec.split_ids.items():
         # The expert split holds its own (few) episodes: checked in full, the offline split's are the sources'.
-        if (split_problem(sid, sources, rec.expert_source) is not None
+        if (split_problem(sid, sources, rec.expert_source, scores, files=True) is not None
                 or (split == "expert" and storage.own_episodes_problem(sid) is not None)):
             shutil.rmtree(storage.dataset_path(sid), ignore_errors=True)
             split_metadata = {**metadata, "imitate_data": {**provenance, "kind": "split", "composition": rec.name,

@@ -159,6 +159,20 @@ def _check_finite(where: str, key: str, array: np.ndarray) -> None:
                            "the file is corrupt: download it again.")
 
 
+def _check_inside(where: str, key: str, array: np.ndarray, space: gym.Space, env_name: str) -> None:
+    """Every row of ``array`` inside the Box ``space`` (what ``verify`` checks later): refused at import."""
+    if not isinstance(space, gym.spaces.Box):
+        return
+    outside = ((array < space.low) | (array > space.high)).reshape(len(array), -1)
+    if outside.any():
+        row, col = (int(i[0]) for i in np.nonzero(outside))
+        value = array.reshape(len(array), -1)[row, col]
+        low, high = space.low.reshape(-1)[col], space.high.reshape(-1)[col]
+        raise DatasetError(f"{where}: {key!r} row {row} column {col} is {value}, outside {env_name}'s {key[:-1]} "
+                           f"space [{low}, {high}] ({int(outside.any(axis=1).sum())} rows are): the data does not "
+                           "come from that environment, or the file is damaged.")
+
+
 def _as_flags(where: str, key: str, array: np.ndarray) -> np.ndarray:
     if array.dtype != bool and not np.isin(array, (0, 1)).all():
         raise DatasetError(f"{where}: {key!r} must hold booleans (or 0/1), found {np.unique(array)[:5]}.")
@@ -237,6 +251,7 @@ def read_d4rl(path: str | Path, task: str, *, drop_timeouts: bool = True) -> Imp
             _check_finite(where, key, data[key])
     for key in ("terminals", "timeouts"):
         data[key] = _as_flags(where, key, data[key])
+    _check_inside(where, "actions", data["actions"], env.action_space, env.spec.id)
     notes: dict = {}
     if data["observations"].shape[1] != obs_dim:  # Ant-v2's
         for key in ("observations", "next_observations"):
@@ -374,6 +389,8 @@ def read_minari(dataset_id: str, *, observation_key: str | None = None, download
         for key, shape in (("observations", (steps + 1, obs_dim)), ("actions", (steps, act_dim)), ("rewards", (steps,))):
             _check_shape(where, key, arrays[key], shape)
             _check_finite(where, key, arrays[key])
+        _check_inside(where, "observations", arrays["observations"], obs_space, dataset_id)
+        _check_inside(where, "actions", arrays["actions"], act_space, dataset_id)
         flags = {}
         for key in ("terminations", "truncations"):
             flags[key] = _as_flags(where, key, np.asarray(raw[key]))
@@ -598,7 +615,7 @@ def _source_problem(p: _Plan, level: str) -> str | None:
 def status(p: _Plan) -> list[str]:
     """What stands between the inputs and a ready-to-load composition (empty: ready)."""
     problems = [prob for level in p.inputs if (prob := _source_problem(p, level)) is not None]
-    return problems or compose.splits_status(p.recipe)
+    return problems or compose.splits_status(p.recipe, check_sources=False)
 
 
 # --- building --------------------------------------------------------------------------------
@@ -693,6 +710,10 @@ def build(p: _Plan, progress: bool = True) -> None:
         storage.clear_stale_staging(p.folder)  # also the caches' .tmp-transitions-* of every split of the task
         _check_same_dims(p)
         stale = [level for level in p.inputs if _source_problem(p, level) is not None]
+        # Room for the imported sources and the caches: about three times the inputs (an upper bound).
+        need = 3 * sum(path.stat().st_size for level in stale for path in p.inputs[level].files) + (1 << 20)
+        storage.check_folder(p.folder, "the Minari root folder", need,
+                             f"Point {storage.ROOT_ENV} at a folder with more room (now {storage.minari_root()}).")
         loaded = {level: _read(p, level) for level in stale}
         expert_id = p.source_ids[p.expert_level]
         if p.expert_level in loaded:

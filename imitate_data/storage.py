@@ -601,6 +601,10 @@ def cache_status(dataset_id: str, check_files: bool = True) -> str | None:
     manifest, problem, text = _read_manifest(folder)
     if problem is not None:
         return problem
+    return _cache_problem(dataset_id, folder, manifest, text, check_files)
+
+
+def _cache_problem(dataset_id: str, folder: Path, manifest: dict, text: str, check_files: bool) -> str | None:
     if manifest.get("format") != CACHE_FORMAT:
         return f"cache format {manifest.get('format')} != {CACHE_FORMAT}"
     if manifest.get("content_sha256") != read_metadata(dataset_id)["content_sha256"]:
@@ -643,10 +647,12 @@ def cache_fix(dataset_id: str) -> str:
 def load_cache(dataset_id: str) -> dict[str, np.ndarray]:
     """Memory-map the cache, after checking it (``cache_status``; cheap once verified)."""
     folder = dataset_path(dataset_id) / CACHE_DIR
-    problem = cache_status(dataset_id)
+    manifest, problem, text = _read_manifest(folder)
+    if problem is None:
+        problem = _cache_problem(dataset_id, folder, manifest, text, check_files=True)
     if problem is not None:
         raise DatasetError(f"{dataset_id} transition cache: {problem}. {cache_fix(dataset_id)}")
-    specs = json.loads((folder / "manifest.json").read_text())["files"]
+    specs = manifest["files"]
     try:
         # Plain ndarray views of the maps: indexing a np.memmap subclass costs more per batch.
         arrays = {key: np.load(folder / f"{key}.npy", mmap_mode="r").view(np.ndarray) for key in CACHE_FILES}
