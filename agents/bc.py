@@ -8,13 +8,14 @@ import torch
 
 from agents.loop import Algorithm, weighted_log_likelihood_loss
 from agents.networks import GaussianPolicy, adam
+from agents.options import BATCH, LR, WIDTH, option
 
 
 @dataclass
 class BCConfig:
-    lr: float = 3e-4
-    batch_size: int = 256
-    hidden: int = 256
+    lr: float = option(3e-4, **LR)
+    batch_size: int = option(256, **BATCH)
+    hidden: int = option(256, **WIDTH)
     standardize: bool = False
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 
 from agents import ALGORITHMS, train
-from imitate_data import DatasetError, DatasetSizes, load_dataset
+from imitate_data import DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset
 
 
 def _options(items: list[str]) -> dict:
@@ -34,7 +34,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-every", type=int, default=5000)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--out", type=Path, default=None, help="log.csv, curve.png, checkpoint.pt")
-    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out (same dataset and options)")
+    parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
                         help="bf16 autocast of the updates (fast with AMX; see benchmarks/bench_agents.py)")
@@ -44,14 +45,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
                         help="algorithm option, e.g. --set beta=0.5 --set divergence=reverse_kl")
     args = parser.parse_args(argv)
+    if not 1 <= args.threads <= 1024:
+        parser.error(f"--threads must be in [1, 1024], got {args.threads}")
     torch.set_num_threads(args.threads)
     try:
         dataset = load_dataset(args.dataset, sizes=DatasetSizes.parse(args.sizes))
         out = args.out or Path("runs") / "agents" / f"{args.algorithm}-{dataset.name}-seed{args.seed}"
         history = train(args.algorithm, dataset, steps=args.steps, seed=args.seed, eval_every=args.eval_every,
-                        eval_episodes=args.eval_episodes, out_dir=out, resume=args.resume,
+                        eval_episodes=args.eval_episodes, out_dir=out, resume=args.resume, overwrite=args.overwrite,
                         precision=args.precision, compile=args.compile, **_options(args.options))
-    except (ValueError, DatasetError, FileNotFoundError) as e:
+    except (ValueError, DatasetError, FileNotFoundError, EnvironmentUnavailable) as e:
         print(f"imitate-train: error: {e}", file=sys.stderr)
         return 2
     if history:

@@ -41,6 +41,7 @@ import torch
 from agents.divergences import get_divergence
 from agents.loop import Algorithm
 from agents.networks import TanhGaussianPolicy, TwinQ, adam, polyak
+from agents.options import BATCH, DISCOUNT, LR, POLYAK, POSITIVE, WIDTH, option
 
 VALUE_TERMS = ("v0", "value_expert", "value")
 CHI2_SAMPLES = ("all", "expert")
@@ -48,16 +49,16 @@ CHI2_SAMPLES = ("all", "expert")
 
 @dataclass
 class IQLearnConfig:
-    value_term: str = "v0"  # run_mujoco.sh for Hopper/Walker2d; "value" for HalfCheetah/Ant
-    chi2_on: str = "all"  # method.regularize=True (MuJoCo scripts); "expert": method.chi=True
-    alpha: float = 0.5  # method.alpha: the regulariser is 1/(4 alpha) E[(Q - gamma V')^2]
-    temperature: float = 1e-2  # agent.init_temp (ant: 1e-3), fixed
-    gamma: float = 0.99
-    tau: float = 0.005
-    critic_lr: float = 3e-4
-    actor_lr: float = 3e-5
-    batch_size: int = 256
-    hidden: int = 256
+    value_term: str = option("v0", choices=VALUE_TERMS)  # run_mujoco.sh for Hopper/Walker2d; "value" for HalfCheetah/Ant
+    chi2_on: str = option("all", choices=CHI2_SAMPLES)  # method.regularize=True (MuJoCo scripts); "expert": method.chi=True
+    alpha: float = option(0.5, **POSITIVE)  # method.alpha: the regulariser is 1/(4 alpha) E[(Q - gamma V')^2]
+    temperature: float = option(1e-2, **POSITIVE)  # agent.init_temp (ant: 1e-3), fixed
+    gamma: float = option(0.99, **DISCOUNT)
+    tau: float = option(0.005, **POLYAK)
+    critic_lr: float = option(3e-4, **LR)
+    actor_lr: float = option(3e-5, **LR)
+    batch_size: int = option(256, **BATCH)
+    hidden: int = option(256, **WIDTH)
     standardize: bool = False
     absorbing: bool = False
 

@@ -8,18 +8,19 @@ import torch
 from agents.divergences import get_divergence
 from agents.loop import Algorithm, weighted_log_likelihood_loss
 from agents.networks import GaussianPolicy, ValueNet, adam
+from agents.options import BATCH, DISCOUNT, LR, POSITIVE, WIDTH, option
 
 
 @dataclass
 class IVLearnConfig:
     divergence: str = "chi2"
-    alpha: float = 0.1
-    gamma: float = 0.99
+    alpha: float = option(0.1, **POSITIVE)
+    gamma: float = option(0.99, **DISCOUNT)
     semi_gradient: bool = False
-    value_lr: float = 3e-4
-    policy_lr: float = 3e-5
-    batch_size: int = 1024
-    hidden: int = 256
+    value_lr: float = option(3e-4, **LR)
+    policy_lr: float = option(3e-5, **LR)
+    batch_size: int = option(1024, **BATCH)
+    hidden: int = option(256, **WIDTH)
     standardize: bool = False
     absorbing: bool = False
 

@@ -22,7 +22,9 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from agents import checkpoint as checkpoints
 from agents.data import TrainingData, prepare
+from agents.options import check_options, check_run_arguments
 from imitate_data import BATCH_KEYS
 
 EVAL_SEED_BASE = 10_000
@@ -128,12 +130,9 @@ def compile_losses(algorithm: Algorithm) -> None:
 
 
 def make_config(algorithm: type[Algorithm], options: dict):
-    fields = {f.name for f in dataclasses.fields(algorithm.Config)}
-    unknown = sorted(set(options) - fields)
-    if unknown:
-        raise ValueError(f"{algorithm.name}: unknown option(s) {', '.join(unknown)}; "
-                         f"options are {', '.join(sorted(fields))}.")
-    return algorithm.Config(**options)
+    """``algorithm.Config(**options)`` after checking each option's name, type (from the
+    annotations) and range (declared next to the field; see ``agents.options``)."""
+    return algorithm.Config(**check_options(algorithm.Config, options, algorithm.name))
 
 
 def evaluate(algorithm: Algorithm, data: TrainingData, dataset, episodes: int,
@@ -185,7 +184,7 @@ def _write_log(history: list[dict], path: Path) -> None:
 def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 5000,
           eval_episodes: int = 10, out_dir: str | Path | None = None, resume: bool = False,
           progress: bool = True, device: str = "cpu", precision: str = "fp32", compile: bool = False,
-          **options) -> list[dict]:
+          overwrite: bool = False, **options) -> list[dict]:
     """Train algorithm ``name`` on ``dataset`` (an ``ImitationDataset``); returns the history
     (one row per evaluation: step, return mean/std, normalized scores, last losses).
 
@@ -193,7 +192,11 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
     CPUs; see benchmarks/bench_agents.py); network outputs and losses stay float32. ``compile=True``
     runs the algorithm's ``compiled`` loss methods through torch.compile and its ``fused`` ones
     with their gradient as one graph (a few seconds of compilation first; the results match
-    eager ones up to float rounding, so a run resumes only with the setting it started with)."""
+    eager ones up to float rounding, so a run resumes only with the setting it started with).
+
+    A checkpoint resumes only on the dataset (name, sizes, content) and options it was saved
+    with, and only if its hash matches; ``out_dir`` holding an earlier run is refused unless
+    ``resume`` or ``overwrite`` (see ``agents.checkpoint``)."""
     from agents import ALGORITHMS
     from imitate_data.storage import atomic_torch_save
 
@@ -204,9 +207,7 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
                          + f" Algorithms: {', '.join(ALGORITHMS)}.")
     if precision not in ("fp32", "bf16"):
         raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
-    if steps < 0 or eval_every <= 0 or eval_episodes < 0:
-        raise ValueError(f"steps must be >= 0 (got {steps}), eval_every > 0 (got {eval_every}), "
-                         f"eval_episodes >= 0 (got {eval_episodes}).")
+    check_run_arguments(steps=steps, seed=seed, eval_every=eval_every, eval_episodes=eval_episodes)
     algorithm_cls = ALGORITHMS[name]
     cfg = make_config(algorithm_cls, options)
     torch.manual_seed(seed)
@@ -217,10 +218,13 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
     step = 0
     out = Path(out_dir) if out_dir is not None else None
     checkpoint = out / "checkpoint.pt" if out else None
+    if out is not None:
+        checkpoints.prepare_out(out, resume, overwrite)
     if resume:
-        if checkpoint is None or not checkpoint.exists():
+        if checkpoint is None:
             raise FileNotFoundError(f"resume=True but there is no checkpoint at {checkpoint}")
-        state = torch.load(checkpoint, map_location=device, weights_only=True)
+        state = checkpoints.load(checkpoint, device)
+        checkpoints.check_dataset(checkpoint, state, dataset)
         if (state["name"], state["config"], state["seed"], state["precision"], state.get("compile", False)) != (
                 name, dataclasses.asdict(cfg), seed, precision, compile):
             raise ValueError(f"{checkpoint} is from another run ({state['name']}, seed {state['seed']}, "
@@ -230,8 +234,6 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
         generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         step, history = state["step"], state["history"]
-    elif out is not None:
-        out.mkdir(parents=True, exist_ok=True)
     if compile:
         compile_losses(algorithm)
 
@@ -257,10 +259,11 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
             if out is not None:
                 _write_log(history, out / "log.csv")
                 _plot(history, out / "curve.png", f"{name} on {dataset.name} (seed {seed})")
-                atomic_torch_save({"name": name, "config": dataclasses.asdict(cfg), "seed": seed,
-                                   "precision": precision, "compile": compile, "step": step,
-                                   "algorithm": algorithm.state_dict(), "generator": generator.get_state(),
-                                   "torch_rng": torch.get_rng_state(), "history": history}, checkpoint)
+                atomic_torch_save(checkpoints.with_integrity(
+                    {"name": name, "config": dataclasses.asdict(cfg), "seed": seed,
+                     "precision": precision, "compile": compile, "step": step,
+                     "algorithm": algorithm.state_dict(), "generator": generator.get_state(),
+                     "torch_rng": torch.get_rng_state(), "history": history}, dataset), checkpoint)
     bar.close()
     return history
 

@@ -17,6 +17,7 @@ import torch
 from torch.nn import functional as F
 
 from agents.networks import DeterministicActor, TwinQ, adam, polyak
+from agents.options import BATCH, DISCOUNT, LR, NON_NEGATIVE, POLYAK, POSITIVE, WIDTH, option
 
 
 @dataclass
@@ -25,16 +26,16 @@ class TD3BCConfig:
     batch of SMODICE's scripts (512; TD3+BC's paper used 256) and their data pipeline:
     observations standardised by the mixture's statistics, absorbing states added."""
 
-    gamma: float = 0.99
-    tau: float = 0.005
-    policy_noise: float = 0.2
-    noise_clip: float = 0.5
-    policy_freq: int = 2
-    alpha: float = 2.5  # lambda = alpha / mean|Q| in the actor's loss
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    batch_size: int = 512
-    hidden: int = 256
+    gamma: float = option(0.99, **DISCOUNT)
+    tau: float = option(0.005, **POLYAK)
+    policy_noise: float = option(0.2, **NON_NEGATIVE)
+    noise_clip: float = option(0.5, **NON_NEGATIVE)
+    policy_freq: int = option(2, ge=1, le=1_000_000)
+    alpha: float = option(2.5, **POSITIVE)  # lambda = alpha / mean|Q| in the actor's loss
+    actor_lr: float = option(3e-4, **LR)
+    critic_lr: float = option(3e-4, **LR)
+    batch_size: int = option(512, **BATCH)
+    hidden: int = option(256, **WIDTH)
     standardize: bool = True
     absorbing: bool = True
 

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -337,3 +338,309 @@ def test_one_corrupt_metadata_json_does_not_stop_list_or_info(garbage, copy_root
     assert data_cli(["info", "walker2d-random+expert", "--sizes", SIZES]) == 0
     problems = verify("hopper-random+expert", SMALL, progress=False)
     assert any(str(path) in p for p in problems)
+
+
+# --- checkpoints refuse what is not theirs -------------------------------------------------------
+
+RUN = dict(steps=20, eval_every=10, eval_episodes=1, progress=False, batch_size=16)
+
+
+@pytest.fixture
+def run_dir(small_dataset, tmp_path):
+    from agents import train
+
+    out = tmp_path / "run"
+    history = train("bc", small_dataset, out_dir=out, **{**RUN, "steps": 10})
+    return out, history
+
+
+@pytest.mark.parametrize("where", [0.3, 0.5, 0.7, 0.9])
+def test_a_bit_flipped_checkpoint_is_refused(where, run_dir, small_dataset):
+    from agents import train
+    from agents.checkpoint import CheckpointError
+
+    out, _ = run_dir
+    path = out / "checkpoint.pt"
+    _flip(path, int(path.stat().st_size * where))
+    with pytest.raises(CheckpointError, match=rf"{path} is damaged"):
+        train("bc", small_dataset, out_dir=out, resume=True, **RUN)
+
+
+def test_altered_weights_with_valid_crcs_are_refused(run_dir, small_dataset):
+    import torch
+
+    from agents import train
+    from agents.checkpoint import CheckpointError
+
+    out, _ = run_dir
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    next(iter(state["algorithm"]["policy"].values())).add_(1e-3)  # a careful edit: the zip is rewritten whole
+    torch.save(state, out / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="do not match the sha256 it was saved with"):
+        train("bc", small_dataset, out_dir=out, resume=True, **RUN)
+
+
+@pytest.mark.parametrize("damage", ["empty", "truncated", "not a zip"])
+def test_a_truncated_or_empty_checkpoint_names_the_file(damage, run_dir, small_dataset):
+    from agents import train
+    from agents.checkpoint import CheckpointError
+
+    out, _ = run_dir
+    path = out / "checkpoint.pt"
+    raw = path.read_bytes()
+    path.write_bytes({"empty": b"", "truncated": raw[: len(raw) // 2], "not a zip": b"PK" + raw[2:][::-1]}[damage])
+    with pytest.raises(CheckpointError, match=rf"{path} is damaged.*--overwrite"):
+        train("bc", small_dataset, out_dir=out, resume=True, **RUN)
+
+
+def test_resume_refuses_another_dataset_or_sizes(run_dir, small_dataset):
+    from agents import train
+    from agents.checkpoint import CheckpointError
+
+    out, _ = run_dir
+    other_sizes = dataclasses.replace(small_dataset, sizes=DatasetSizes(**{**SMALL.__dict__, "seed": 1}))
+    other_data = dataclasses.replace(small_dataset, name="hopper-medium+expert",
+                                     metadata={**small_dataset.metadata, "content_sha256": "0" * 64})
+    for other, what in ((other_sizes, "sizes"), (other_data, "content_sha256")):
+        with pytest.raises(CheckpointError, match=rf"was trained on hopper-random\+expert .*{what}=.*not resuming"):
+            train("bc", other, out_dir=out, resume=True, **RUN)
+    history = train("bc", small_dataset, out_dir=out, resume=True, **RUN)  # its own data still resumes
+    assert [row["step"] for row in history] == [10, 20]
+
+
+def test_an_earlier_run_is_not_overwritten_without_the_flag(run_dir, small_dataset, capsys):
+    from agents import train
+    from agents.checkpoint import CheckpointError
+    from agents.cli import main as train_cli
+
+    out, first = run_dir
+    before = (out / "checkpoint.pt").read_bytes()
+    with pytest.raises(CheckpointError, match="already holds a run.*--resume.*--overwrite"):
+        train("bc", small_dataset, out_dir=out, **RUN)
+    assert (out / "checkpoint.pt").read_bytes() == before
+    assert train_cli(["bc", "--steps", "10", "--eval-every", "10", "--eval-episodes", "1", "--sizes", SIZES,
+                      "--out", str(out), "--set", "batch_size=16"]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    again = train("bc", small_dataset, out_dir=out, overwrite=True, **{**RUN, "steps": 10})
+    assert again == first  # replaced by an identical run (same seed, same curve)
+
+
+def test_interrupted_writes_leave_no_temporary_files_after_the_next_start(run_dir, small_dataset):
+    from agents import train
+
+    out, _ = run_dir
+    stale = [out / ".checkpoint.pt.x1y2.tmp", out / "log.csv.tmp", out / "curve.tmp.png"]
+    for path in stale:
+        path.write_bytes(b"half")
+    train("bc", small_dataset, out_dir=out, resume=True, **RUN)
+    assert not any(path.exists() for path in stale)
+
+
+def test_a_checkpoint_of_an_older_version_still_resumes(run_dir, small_dataset):
+    import torch
+
+    from agents import train
+
+    out, _ = run_dir
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    for key in ("sha256", "dataset", "format"):
+        del state[key]
+    torch.save(state, out / "checkpoint.pt")
+    with pytest.warns(UserWarning, match="written before checkpoints carried a hash"):
+        history = train("bc", small_dataset, out_dir=out, resume=True, **RUN)
+    assert history[-1]["step"] == 20
+
+
+@pytest.mark.parametrize("make", ["file", "unwritable"])
+def test_an_out_that_is_a_file_or_unwritable_is_refused_before_training(make, small_dataset, tmp_path, monkeypatch):
+    import errno as errno_
+
+    from agents import train
+
+    out = tmp_path / "out"
+    if make == "file":
+        out.write_text("not a folder")
+        match = f"{out} is a file, not a folder"
+    else:
+        real = tempfile.mkstemp
+
+        def denied(*args, **kwargs):  # as a folder without write permission (tests may run as root)
+            if str(kwargs.get("dir", "")).startswith(str(out)):
+                raise PermissionError(errno_.EACCES, "Permission denied", str(out))
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(tempfile, "mkstemp", denied)
+        match = f"Cannot write the run folder \\(--out\\) {out}: it needs write access"
+    with pytest.raises(DatasetError, match=match):
+        train("bc", small_dataset, out_dir=out, **RUN)
+
+
+# --- options of every algorithm: types from the annotations, ranges next to the fields ------------
+
+@pytest.mark.parametrize("name, options, message", [
+    ("recoil", {"standardize": "no"}, "recoil: standardize must be True or False; got 'no'"),
+    ("bc", {"lr": 1e400}, "bc: lr must be a finite number; got inf"),
+    ("recoil", {"hidden": 0}, "recoil: hidden must be >= 1"),
+    ("recoil", {"beta": 2}, "recoil: beta must be > 0 and < 1; got 2"),
+    ("recoil", {"beta": 0}, "recoil: beta must be > 0 and < 1; got 0"),
+    ("bc", {"lr": "abc"}, "bc: lr must be a finite number; got 'abc'"),
+    ("bc", {"batch_size": 0}, "bc: batch_size must be >= 1"),
+    ("bc", {"batch_size": -1}, "bc: batch_size must be >= 1"),
+    ("bc", {"batch_size": 1.5}, "bc: batch_size must be an integer; got 1.5"),
+    ("smodice", {"gamma": 1.0}, "smodice: gamma must be >= 0 and < 1"),
+    ("rce", {"policy_freq": 0}, "rce: policy_freq must be >= 1"),
+    ("iqlearn", {"value_term": "vo"}, "iqlearn: value_term must be one of v0, value_expert, value"),
+    ("recoil-released", {"tau": float("nan")}, "recoil-released: tau must be a finite number"),
+    ("oril", {"disc_steps": True}, "oril: disc_steps must be an integer; got True"),
+])
+def test_bad_options_are_clear_errors_before_anything_runs(name, options, message, small_dataset):
+    from agents import train
+
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        train(name, small_dataset, **RUN | options)
+
+
+@pytest.mark.parametrize("argument, value", [("eval_episodes", 0), ("eval_every", 0), ("steps", 1.5),
+                                             ("steps", 10**12), ("seed", "1")])
+def test_bad_loop_arguments_are_clear_errors(argument, value, small_dataset):
+    from agents import train
+
+    with pytest.raises(ValueError, match=f"{argument} must be"):
+        train("bc", small_dataset, **{**RUN, argument: value})
+
+
+def test_bad_options_on_the_command_line(capsys):
+    from agents.cli import main as train_cli
+
+    for item, message in (("standardize=no", "standardize must be True or False; got 'no'"),
+                          ("lr=1e400", "lr must be a finite number; got inf"), ("lr=abc", "got 'abc'")):
+        assert train_cli(["bc", "--steps", "1", "--sizes", SIZES, "--set", item]) == 2
+        assert message in capsys.readouterr().err
+    assert train_cli(["bc", "--steps", "1", "--sizes", SIZES, "--eval-episodes", "0"]) == 2
+    assert "eval_episodes must be >= 1" in capsys.readouterr().err
+
+
+def test_every_default_config_passes_its_own_checks():
+    from agents import ALGORITHMS
+    from agents.loop import make_config
+
+    for cls in ALGORITHMS.values():
+        default = make_config(cls, {})
+        assert make_config(cls, dataclasses.asdict(default)) == default
+
+
+# --- API inputs ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("call, message", [
+    (lambda: load_dataset(None), "dataset name must be a string"),
+    (lambda: load_dataset(3), "dataset name must be a string"),
+    (lambda: load_dataset("hopper-random+expert", sizes="small"), "sizes must be a DatasetSizes"),
+    (lambda: load_dataset("hopper-random+expert", sizes={"offline_steps": 5}), "sizes must be a DatasetSizes"),
+    (lambda: load_dataset("hopper-random+expert", source=None), "source must be"),
+    (lambda: load_dataset("hopper-random+expert", source="d4rl", files={"random": None}), "files must map"),
+    (lambda: DatasetSizes(offline_steps=5000.0), "must be an integer"),
+    (lambda: DatasetSizes.parse("offline_steps=99999999999"), r"must be in \[1, 10000000\]"),
+])
+def test_api_inputs_of_the_wrong_kind_are_clear_errors(call, message, fresh_root):
+    with pytest.raises(ValueError, match=message):
+        call()
+    assert not fresh_root.exists() or not any(fresh_root.rglob("*"))  # nothing was written
+
+
+# --- resources: read-only root, full disk, foreign actions, umask ----------------------------------
+
+def test_a_read_only_root_is_a_clear_error(fresh_root, monkeypatch):
+    import errno as errno_
+
+    fresh_root.mkdir()
+    if os.geteuid() != 0:
+        fresh_root.chmod(0o555)
+    else:  # root ignores permissions: the file system says read-only instead
+        real = Path.mkdir
+
+        def read_only(self, *args, **kwargs):
+            if str(self).startswith(str(fresh_root)):
+                raise OSError(errno_.EROFS, "Read-only file system", str(self))
+            return real(self, *args, **kwargs)
+
+        monkeypatch.setattr(Path, "mkdir", read_only)
+    try:
+        with pytest.raises(DatasetError, match=rf"Cannot write the lock of {fresh_root}.*needs write access.*"
+                                               r"Point MINARI_DATASETS_PATH at a writable folder"):
+            load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+    finally:
+        fresh_root.chmod(0o755)
+
+
+def test_a_build_without_the_disk_it_needs_stops_before_recording(fresh_root, monkeypatch):
+    import collections
+
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**9, 10**9 - 1000, 1000))
+    with pytest.raises(DatasetError, match=r"has 0.0 MB free, but this needs about [\d.]+ MB.*MINARI_DATASETS_PATH"):
+        load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+    assert not list(fresh_root.rglob("metadata.json"))
+
+
+def test_a_full_disk_during_a_write_names_the_path(copy_root, monkeypatch):
+    import errno as errno_
+
+    def full(*args, **kwargs):
+        raise OSError(errno_.ENOSPC, "No space left on device", str(args[0]))
+
+    shutil.rmtree(_cache())
+    monkeypatch.setattr(np, "save", full)
+    with pytest.raises(DatasetError, match=r"Cannot write the transition cache .*: it needs free space on that disk"):
+        load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+
+
+def test_d4rl_actions_outside_the_action_space_are_refused_at_import(fresh_root, tmp_path):
+    make_d4rl(tmp_path / "hopper_expert-v2.hdf5", 11, 3, [30] * 6, ["terminal", "timeout"] * 3)
+    make_d4rl(tmp_path / "hopper_random-v2.hdf5", 11, 3, [9] * 5, ["terminal"] * 5, seed=1)
+    with h5py.File(tmp_path / "hopper_random-v2.hdf5", "r+") as f:
+        f["actions"][7, 2] = 1.5
+    with pytest.raises(DatasetError, match=r"hopper_random-v2.hdf5: 'actions' row 7 column 2 is 1.5, outside "
+                                           r"Hopper-v5's action space \[-1.0, 1.0\]"):
+        load_dataset("hopper-random+expert", source="d4rl", folder=tmp_path, sizes=SMALL, progress=False)
+    assert not list(fresh_root.rglob("metadata.json"))
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_exported_files_and_checkpoints_respect_the_umask(umask, copy_root, small_dataset, tmp_path):
+    from agents import train
+
+    old = os.umask(umask)
+    try:
+        paths = export_d4rl(small_dataset, tmp_path / "d4rl")
+        train("bc", small_dataset, out_dir=tmp_path / "run", **{**RUN, "steps": 10})
+    finally:
+        os.umask(old)
+    for path in [*paths, tmp_path / "run" / "checkpoint.pt"]:
+        assert path.stat().st_mode & 0o777 == 0o666 & ~umask, path
+
+
+def test_verify_names_the_cheapest_repair(copy_root, capsys):
+    # Only a cache is damaged: a plain build (no --force, which would re-record the sources).
+    _flip(_cache("expert") / "transitions.npy", 200)
+    assert data_cli(["verify", "hopper-random+expert", "--sizes", SIZES, "--quiet"]) == 1
+    out = capsys.readouterr().out
+    assert "Repair with: `imitate-data build hopper-random+expert --sizes" in out and "--force" not in out
+    # The expert split's own data is damaged: that same plain build composes it again.
+    path = storage.dataset_path(COMP.split_id("expert", SMALL)) / "data" / "main_data.hdf5"
+    with h5py.File(path, "r+") as f:
+        f["episode_0/rewards"][0] += 1.0
+    assert data_cli(["verify", "hopper-random+expert", "--sizes", SIZES, "--quiet"]) == 1
+    assert "--force" not in capsys.readouterr().out
+    assert data_cli(["build", "hopper-random+expert", "--sizes", SIZES, "--quiet"]) == 0
+    assert verify("hopper-random+expert", SMALL, progress=False) == []
+
+
+def test_a_truncated_split_is_repaired_by_a_plain_build(copy_root, capsys):
+    path = storage.dataset_path(COMP.split_id("offline", SMALL)) / "data" / "main_data.hdf5"
+    with open(path, "r+b") as f:
+        f.truncate(path.stat().st_size // 2)
+    assert any("truncated or corrupt" in p for p in verify("hopper-random+expert", SMALL, progress=False))
+    assert data_cli(["verify", "hopper-random+expert", "--sizes", SIZES, "--quiet"]) == 1
+    assert "Repair with: `imitate-data build hopper-random+expert --sizes" in capsys.readouterr().out
+    assert data_cli(["build", "hopper-random+expert", "--sizes", SIZES, "--quiet"]) == 0
+    assert verify("hopper-random+expert", SMALL, progress=False) == []
