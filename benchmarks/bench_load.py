@@ -6,6 +6,10 @@ cost of a 256-transition batch; measured side by side in one run.
 "ours, warm" is ``load_dataset`` on a built dataset (maps the transition cache) plus one
 batch; "minari" is ``minari.load_dataset`` on the same offline split plus ``iterate_episodes``
 into the same flat arrays (what users otherwise write by hand).
+
+The cache is checked on load: its files' sha256 the first time (and after any change to
+them), then only their (inode, size, mtime, ctime) against the stamp that check left. "first
+load after a change" removes the stamps before each call, so it measures the full check.
 """
 from __future__ import annotations
 
@@ -25,6 +29,16 @@ def ours(name, sizes) -> float:
     ds = load_dataset(name, build=False, sizes=sizes)
     ds.offline.sample(256, np.random.default_rng(0))
     return time.perf_counter() - start
+
+
+def ours_unverified(name, sizes, split_ids) -> float:
+    """``ours`` as the first load after the cache changed: no stamp, every file hashed."""
+    from imitate_data import storage
+
+    for sid in split_ids:
+        (storage.dataset_path(sid) / storage.CACHE_DIR / storage.STAMP_FILE).unlink(missing_ok=True)
+    storage._VERIFIED.clear()
+    return ours(name, sizes)
 
 
 def with_minari(dataset_id: str) -> float:
@@ -63,14 +77,22 @@ def main() -> None:
     torch.set_num_threads(1)
     sizes = DatasetSizes.parse(args.sizes)
     ds = load_dataset(args.name, sizes=sizes)  # builds it if needed (not timed)
+    from imitate_data import storage
+
+    ours(args.name, sizes)  # leaves the stamps
     ours_s = statistics.median(ours(args.name, sizes) for _ in range(args.repeats))
+    check_s = statistics.median(ours_unverified(args.name, sizes, ds.minari_ids.values()) for _ in range(args.repeats))
+    cache_mb = sum(p.stat().st_size for sid in ds.minari_ids.values()
+                   for p in (storage.dataset_path(sid) / storage.CACHE_DIR).glob("*.npy")) / 1e6
     minari_s = statistics.median(with_minari(ds.minari_ids["offline"]) for _ in range(max(1, args.repeats // 2)))
     rng = np.random.default_rng(0)
     memory = ds.offline.to_memory()
     on_torch = ds.offline.to_torch()
     generator = torch.Generator().manual_seed(0)
     print(f"{args.name}: {len(ds.offline)} offline transitions in {ds.offline.num_episodes} episodes")
-    print(f"  ready for training, ours (warm)   {ours_s * 1e3:9.1f} ms")
+    print(f"  ready for training, ours (warm)   {ours_s * 1e3:9.1f} ms   (cache checked by its stamp)")
+    print(f"  first load after a change         {check_s * 1e3:9.1f} ms   (sha256 of the {cache_mb:.0f} MB cache: "
+          f"{cache_mb / max(check_s - ours_s, 1e-9):.0f} MB/s)")
     print(f"  minari load + iterate_episodes    {minari_s * 1e3:9.1f} ms   ratio {minari_s / ours_s:.0f}x faster")
     print(f"  256-batch, memory-mapped cache    {per_call_us(lambda: ds.offline.sample(256, rng), 2000):9.1f} us")
     print(f"  256-batch, to_memory()            {per_call_us(lambda: memory.sample(256, rng), 2000):9.1f} us")
