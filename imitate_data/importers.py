@@ -131,8 +131,12 @@ def spaces_of(dataset_id: str) -> EnvSpaces:
     from minari.serialization import deserialize_space
 
     meta = storage.read_metadata(dataset_id)
-    spec = EnvSpec.from_json(meta["env_spec"]) if "env_spec" in meta else None
-    return EnvSpaces(deserialize_space(meta["observation_space"]), deserialize_space(meta["action_space"]), spec)
+    try:  # parsing imports nothing: the spec is only ever made through envs.make_env
+        spec = EnvSpec.from_json(meta["env_spec"]) if "env_spec" in meta else None
+        return EnvSpaces(deserialize_space(meta["observation_space"]), deserialize_space(meta["action_space"]), spec)
+    except Exception as e:  # noqa: BLE001 - json, EnvSpec and Minari's deserialisers raise several kinds
+        raise DatasetError(f"{dataset_id}: the spaces or env_spec in its metadata.json cannot be read "
+                           f"({type(e).__name__}: {e}).") from None
 
 
 def make_dataset_env(metadata: dict, **kwargs) -> gym.Env:

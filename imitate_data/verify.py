@@ -110,7 +110,7 @@ def repair(name: str, problems: list[str], sizes: DatasetSizes = DatasetSizes(),
     try:
         recipe = compose.recipe(comp, sizes) if source == "zoo" else importers.imported_recipe(name, source, sizes)
         sources = [recipe.offline_source, recipe.expert_source]
-        damaged = [sid for sid in sources if any(p.startswith(sid) for p in problems)]
+        damaged = [sid for sid in sources if any(sid in p for p in problems)]  # by id, or by a path holding it
     except (storage.DatasetError, ValueError):  # the import's own record is unreadable
         sources, damaged = None, [None]
     sizes_arg = compose.sizes_argument(sizes)

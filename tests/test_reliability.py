@@ -338,6 +338,8 @@ def test_one_corrupt_metadata_json_does_not_stop_list_or_info(garbage, copy_root
     assert data_cli(["info", "walker2d-random+expert", "--sizes", SIZES]) == 0
     problems = verify("hopper-random+expert", SMALL, progress=False)
     assert any(str(path) in p for p in problems)
+    assert data_cli(["verify", "hopper-random+expert", "--sizes", SIZES, "--quiet"]) == 1
+    assert "Repair with: `imitate-data build hopper-random+expert --force" in capsys.readouterr().out
 
 
 # --- checkpoints refuse what is not theirs -------------------------------------------------------
@@ -644,3 +646,13 @@ def test_a_truncated_split_is_repaired_by_a_plain_build(copy_root, capsys):
     assert "Repair with: `imitate-data build hopper-random+expert --sizes" in capsys.readouterr().out
     assert data_cli(["build", "hopper-random+expert", "--sizes", SIZES, "--quiet"]) == 0
     assert verify("hopper-random+expert", SMALL, progress=False) == []
+
+
+def test_an_export_folder_that_is_a_file_is_a_clear_error(copy_root, tmp_path, capsys):
+    target = tmp_path / "taken"
+    target.write_text("a file")
+    for fmt in ("d4rl", "minari"):
+        assert data_cli(["export", "hopper-random+expert", "--format", fmt, "--sizes", SIZES, "--output", str(target),
+                         "--quiet"]) == 2
+        assert f"{target} is a file, not a folder" in capsys.readouterr().err
+    assert target.read_text() == "a file"
