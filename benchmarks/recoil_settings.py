@@ -156,7 +156,7 @@ def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], co
         for r in results:
             rec = r["records"]
             lines.append(f"| {task} | {setting_name(r['temperature'], r['layernorm'])} | "
-                         f"{'passed' if r['passed'] else r['reason']} | {rec['step'][-1] if rec['step'] else 0} | "
+                         f"{'passed' if r['passed'] else r['reason'].replace('|', '&#124;')} | {rec['step'][-1] if rec['step'] else 0} | "
                          f"{rec['critic_loss'][-1]:.3g} | {max(rec['q_max_abs']):.1f} |")
     lines += ["", "Chosen (`agents.recoil.TASK_SETTINGS`):", "", "```python"]
     lines += [f"{task!r}: {{'temperature': {r['temperature']}, 'layernorm': {r['layernorm']}}},"

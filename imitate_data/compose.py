@@ -18,8 +18,8 @@ from gymnasium.envs.registration import EnvSpec
 
 from imitate_data import policies, storage
 from imitate_data.collect import Episode, base_seed, collect, mean_return
-from imitate_data.registry import (D4RL_REF_SCORES, Composition, DatasetSizes, env_id, parse_name,
-                                   source_id)
+from imitate_data.registry import (D4RL_REF_SCORES, MAX_EPISODE_STEPS, Composition, DatasetSizes, env_id,
+                                   parse_name, source_id)
 from imitate_data.storage import DatasetError, EpisodeLink
 
 FORMAT = 0
@@ -52,11 +52,15 @@ def task_folder(task: str, sizes: DatasetSizes) -> Path:
     return storage.minari_root() / sizes.namespace / task
 
 
-def rebuild_hint(name: str, sizes: DatasetSizes) -> str:
+def sizes_argument(sizes: DatasetSizes) -> str:
+    """`` --sizes k=v,...`` for a non-canonical variant, else ''."""
     if sizes.is_canonical:
-        return f"`imitate-data build {name} --force`"
-    custom = ",".join(f"{k}={v}" for k, v in asdict(sizes).items() if v is not None)
-    return f"`imitate-data build {name} --force --sizes {custom}`"
+        return ""
+    return " --sizes " + ",".join(f"{k}={v}" for k, v in asdict(sizes).items() if v is not None)
+
+
+def rebuild_hint(name: str, sizes: DatasetSizes) -> str:
+    return f"`imitate-data build {name} --force{sizes_argument(sizes)}`"
 
 
 def _zoo_hashes(task: str) -> dict[str, str | None]:
@@ -68,9 +72,12 @@ def _source_is_current(task: str, level: str, sizes: DatasetSizes) -> str | None
     sid = source_id(task, level, sizes)
     if not storage.exists(sid):
         return f"{sid} is not built"
-    recorded = storage.read_metadata(sid).get("imitate_data", {})
+    meta = storage.read_metadata(sid)
+    recorded = meta.get("imitate_data", {})
     if recorded.get("format") != FORMAT:
         return f"{sid} has format {recorded.get('format')}, this package reads format {FORMAT}"
+    if (problem := metadata_problem(sid, meta)) is not None:
+        return problem
     shipped = _zoo_hashes(task)
     for used in ("expert", level) if level != "random" else ("expert",):
         if shipped[used] is not None and recorded.get("zoo", {}).get(used) != shipped[used]:
@@ -82,7 +89,7 @@ def status(comp: Composition, sizes: DatasetSizes) -> list[str]:
     """What stands between ``comp`` and a ready-to-load dataset (empty: ready)."""
     problems = [p for level in (comp.offline_level, "expert")
                 if (p := _source_is_current(comp.task, level, sizes)) is not None]
-    return problems or splits_status(recipe(comp, sizes))
+    return problems or splits_status(recipe(comp, sizes), check_sources=False)
 
 
 @dataclass(frozen=True)
@@ -112,19 +119,58 @@ def recipe(comp: Composition, sizes: DatasetSizes) -> SplitRecipe:
                        sizes.expert_split_steps, {split: comp.split_id(split, sizes) for split in ("offline", "expert")})
 
 
-def _source_checksums(rec: SplitRecipe) -> dict[str, str]:
-    return {sid: storage.read_metadata(sid)["content_sha256"] for sid in (rec.offline_source, rec.expert_source)}
+def metadata_problem(sid: str, meta: dict) -> str | None:
+    """Why ``meta`` (of dataset ``sid``) must not be used: edited or damaged (``metadata_sha256``),
+    or reference scores that are missing, not finite, or max <= min. None: fine."""
+    if (problem := storage.metadata_problem(sid, meta)) is not None:
+        return problem
+    try:
+        storage.reference_scores(meta, sid)
+    except DatasetError as e:
+        return str(e)
+    return None
 
 
-def splits_status(rec: SplitRecipe) -> list[str]:
-    """What stands between existing sources and ready splits with their caches (empty: ready)."""
-    sources = _source_checksums(rec)
-    problems = []
+def split_problem(sid: str, sources: dict[str, str], expert_source: str, expert_scores: tuple[float, float],
+                  files: bool = False) -> str | None:
+    """Why split ``sid`` must be composed again (it is derived data), or None. Its reference
+    scores are those of its expert source (zoo sources of a task share theirs). ``files``: also
+    open its HDF5 file (a build does; a load reads only the verified cache)."""
+    if not storage.exists(sid):
+        return f"{sid} is not built"
+    try:
+        meta = storage.read_metadata(sid)
+    except DatasetError as e:
+        return str(e)
+    if meta.get("imitate_data", {}).get("sources") != sources:
+        return f"{sid} was composed from other source data"
+    if (problem := metadata_problem(sid, meta)) is not None:
+        return problem
+    if storage.reference_scores(meta, sid) != expert_scores:
+        return f"{sid}: its reference scores differ from those of its source {expert_source} (metadata was edited)"
+    if files and (problem := storage.structure_problem(sid, meta)) is not None:
+        return problem
+    return None
+
+
+def _sources(rec: SplitRecipe, check: bool) -> tuple[dict[str, str], tuple[float, float], list[str]]:
+    """(content checksums of the sources, the expert source's reference scores, problems of the
+    sources' metadata if ``check``)."""
+    metas = {sid: storage.read_metadata(sid) for sid in (rec.offline_source, rec.expert_source)}
+    problems = [p for sid, meta in metas.items() if check and (p := metadata_problem(sid, meta)) is not None]
+    scores = (0.0, 0.0) if problems else storage.reference_scores(metas[rec.expert_source], rec.expert_source)
+    return {sid: meta["content_sha256"] for sid, meta in metas.items()}, scores, problems
+
+
+def splits_status(rec: SplitRecipe, check_sources: bool = True) -> list[str]:
+    """What stands between existing sources and ready splits with their caches (empty: ready).
+    ``check_sources=False``: the sources' metadata was checked already (``status``)."""
+    sources, scores, problems = _sources(rec, check_sources)
+    if problems:
+        return problems
     for sid in rec.split_ids.values():
-        if not storage.exists(sid):
-            problems.append(f"{sid} is not built")
-        elif storage.read_metadata(sid).get("imitate_data", {}).get("sources") != sources:
-            problems.append(f"{sid} was composed from other source data")
+        if (problem := split_problem(sid, sources, rec.expert_source, scores)) is not None:
+            problems.append(problem)
         elif (cache := storage.cache_status(sid)) is not None:
             problems.append(f"{sid} transition cache: {cache}")
     return problems
@@ -136,13 +182,15 @@ def build(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = T
     comp = parse_name(name)
     folder = task_folder(comp.task, sizes)
     with storage.file_lock(folder / ".lock"):
-        storage.clear_stale_staging(folder)
-        storage.clear_stale_staging(folder / comp.minari_name)
+        storage.clear_stale_staging(folder)  # also the caches' .tmp-transitions-* of every split of the task
         needed = ["expert"] + (["medium"] if comp.offline_level == "medium" else [])
         zoo = {level: policies.load_policy(comp.task, level) for level in needed}  # fails at once
         if force:
             for sid in [comp.split_id(s, sizes) for s in ("offline", "expert")] + list(comp.source_ids(sizes).values()):
                 shutil.rmtree(storage.dataset_path(sid), ignore_errors=True)
+        if status(comp, sizes):  # something to write: is there room for it? (before hours of recording)
+            storage.check_folder(folder, "the Minari root folder", bytes_needed(comp, sizes),
+                                 f"Point {storage.ROOT_ENV} at a folder with more room (now {storage.minari_root()}).")
         for level in (comp.offline_level, "expert"):
             problem = _source_is_current(comp.task, level, sizes)
             if problem is None:
@@ -154,6 +202,21 @@ def build(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = T
     return comp
 
 
+def bytes_needed(comp: Composition, sizes: DatasetSizes) -> int:
+    """About the disk a build of ``comp`` still needs (an upper bound: expert episodes counted at
+    their time limit): sources not yet recorded, then both splits' transition caches."""
+    env = gym.make(env_id(comp.task))
+    obs, act = env.observation_space.shape[0], env.action_space.shape[0]
+    env.close()
+    source_row, cache_row = (obs + act + 1) * 4 + 2, (2 * obs + act + 1) * 4 + 3  # float32 fields, bool flags
+    expert_steps = sizes.expert_source_trajectories(comp.task) * MAX_EPISODE_STEPS
+    need = sum(steps * source_row for level, steps in ((comp.offline_level, sizes.offline_steps), ("expert", expert_steps))
+               if not storage.exists(source_id(comp.task, level, sizes)))
+    mixture = sizes.offline_steps + sizes.n_expert(comp.task, comp.expert_level) * MAX_EPISODE_STEPS
+    need += mixture * cache_row + sizes.expert_split_steps * (source_row + cache_row)
+    return int(need * 1.1) + (1 << 20)
+
+
 def reference_scores(task: str, sizes: DatasetSizes, expert: policies.Policy,
                      progress: bool) -> tuple[float, float]:
     """(ref_min_score, ref_max_score): mean returns of the random and of the expert policy
@@ -162,15 +225,16 @@ def reference_scores(task: str, sizes: DatasetSizes, expert: policies.Policy,
     for level in ("random", "medium", "expert"):
         sid = source_id(task, level, sizes)
         if storage.exists(sid) and _source_is_current(task, level, sizes) is None:
-            meta = storage.read_metadata(sid)
-            return meta["ref_min_score"], meta["ref_max_score"]
+            return storage.reference_scores(storage.read_metadata(sid), sid)
     env = gym.make(env_id(task))
     random_policy = policies.load_policy(task, "random", env.action_space)
     low = mean_return(env, random_policy, base_seed(task, "reference", "random", sizes.seed),
                       sizes.reference_episodes, progress, desc=f"{task} ref_min_score (random)")
     high = mean_return(env, expert, base_seed(task, "reference", "expert", sizes.seed),
                        sizes.reference_episodes, progress, desc=f"{task} ref_max_score (expert)")
-    return low, high
+    return storage.reference_scores({"ref_min_score": low, "ref_max_score": high}, f"{task} reference scores",
+                                    fix=f"The expert policy of the zoo ({policies.zoo_dir()}) scores no better than "
+                                        "uniform random actions: it cannot define normalised scores.")
 
 
 def _common_metadata(task: str, sizes: DatasetSizes, ref: tuple[float, float]) -> dict:
@@ -232,8 +296,7 @@ def _expert_split_episodes(expert_id: str, steps: int) -> list[Episode]:
 
 def _compose(comp: Composition, sizes: DatasetSizes, progress: bool) -> None:
     rec = recipe(comp, sizes)
-    source_meta = storage.read_metadata(rec.offline_source)
-    ref = (source_meta["ref_min_score"], source_meta["ref_max_score"])
+    ref = storage.reference_scores(storage.read_metadata(rec.offline_source), rec.offline_source)
     compose_splits(rec, gym.make(env_id(comp.task)), {**_common_metadata(comp.task, sizes, ref),
                                                       "algorithm_name": "composition of imitate-data sources"},
                    _provenance(comp.task, sizes), progress, f"Rebuild with {rebuild_hint(comp.name, sizes)}.")
@@ -245,10 +308,11 @@ def compose_splits(rec: SplitRecipe, env: EnvLike, metadata: dict, provenance: d
     its transition cache. ``env`` gives the spaces and spec; ``metadata`` and ``provenance``
     (the ``imitate_data`` dict) are shared by both splits; ``fix`` tells the user what to do
     when the sources are too small."""
-    sources = _source_checksums(rec)
+    sources, scores, _ = _sources(rec, check=False)
     for split, sid in rec.split_ids.items():
-        meta = storage.read_metadata(sid) if storage.exists(sid) else None
-        if meta is None or meta.get("imitate_data", {}).get("sources") != sources:
+        # The expert split holds its own (few) episodes: checked in full, the offline split's are the sources'.
+        if (split_problem(sid, sources, rec.expert_source, scores, files=True) is not None
+                or (split == "expert" and storage.own_episodes_problem(sid) is not None)):
             shutil.rmtree(storage.dataset_path(sid), ignore_errors=True)
             split_metadata = {**metadata, "imitate_data": {**provenance, "kind": "split", "composition": rec.name,
                                                            "split": split, "recipe": rec.as_dict(), "sources": sources}}

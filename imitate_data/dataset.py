@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 
 from imitate_data import compose, importers, storage
-from imitate_data.registry import Composition, DatasetSizes, env_id
+from imitate_data.registry import Composition, DatasetSizes, InputTypeError, check_name, env_id
 from imitate_data.storage import DatasetError
 from imitate_data.transitions import Transitions
 
@@ -34,13 +34,18 @@ class ImitationDataset:
         """d0: the first observation of every trajectory of the mixture (expert and offline)."""
         return self.offline.initial_observations
 
+    def _scores(self, keys: tuple[str, str] = ("ref_min_score", "ref_max_score")) -> tuple[float, float]:
+        return storage.reference_scores(self.metadata, f"{self.name} ({self.minari_ids.get('offline')})", keys,
+                                        "Its metadata is damaged: `imitate-data verify` names the command that "
+                                        "repairs it.")
+
     @property
     def ref_min_score(self) -> float:
-        return float(self.metadata["ref_min_score"])
+        return self._scores()[0]
 
     @property
     def ref_max_score(self) -> float:
-        return float(self.metadata["ref_max_score"])
+        return self._scores()[1]
 
     @property
     def source(self) -> str:
@@ -75,19 +80,38 @@ class ImitationDataset:
 
     def d4rl_normalize_score(self, returns):
         """The same on D4RL's reference scores (v2 environments), for comparison with papers."""
-        low, high = self.metadata["d4rl_ref_min_score"], self.metadata["d4rl_ref_max_score"]
+        low, high = self._scores(("d4rl_ref_min_score", "d4rl_ref_max_score"))
         return 100.0 * (np.asarray(returns, dtype=np.float64) - low) / (high - low)
 
     def minari_datasets(self) -> dict:
         """Both splits as ``minari.MinariDataset`` objects."""
         import minari
 
-        return {split: minari.load_dataset(sid) for split, sid in self.minari_ids.items()}
+        with storage.minari_env():  # Minari reads MINARI_DATASETS_PATH itself: give it the absolute root
+            return {split: minari.load_dataset(sid) for split, sid in self.minari_ids.items()}
+
+
+def check_arguments(name: object, sizes: object, source: object = "zoo", files: object = None,
+                    folder: object = None) -> None:
+    """Clear errors for arguments of the wrong type, before anything is read or written."""
+    check_name(name)
+    if not isinstance(sizes, DatasetSizes):
+        raise InputTypeError(f"sizes must be a DatasetSizes, e.g. DatasetSizes(offline_steps=5000) (or "
+                             f"DatasetSizes.parse('offline_steps=5000')), not {type(sizes).__name__} ({sizes!r}).")
+    if not isinstance(source, str):
+        raise InputTypeError(f"source must be 'zoo', 'd4rl' or 'minari', not {type(source).__name__} ({source!r}).")
+    if files is not None and (not isinstance(files, dict)
+                              or not all(isinstance(k, str) and isinstance(v, (str, Path)) for k, v in files.items())):
+        raise InputTypeError(f"files must map levels to paths, e.g. {{'random': 'hopper_random-v2.hdf5', 'expert': "
+                             f"'hopper_expert-v2.hdf5'}}, not {files!r}.")
+    if folder is not None and not isinstance(folder, (str, Path)):
+        raise InputTypeError(f"folder must be a path, not {type(folder).__name__} ({folder!r}).")
 
 
 def build_dataset(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = True,
                   force: bool = False) -> None:
     """Record and compose ``name`` (and its sources) unless already built and current."""
+    check_arguments(name, sizes)
     compose.build(name, sizes, progress=progress, force=force)
 
 
@@ -102,6 +126,7 @@ def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes:
     ``source="minari"`` composes datasets in the local Minari root (``download=True``: let
     Minari fetch them), including the robotics compositions (``importers.robotics_datasets()``).
     """
+    check_arguments(name, sizes, source, files, folder)
     if source != "zoo":
         comp, split_ids = importers.prepare(name, source, sizes=sizes, files=files, folder=folder, download=download,
                                             build_missing=build, progress=progress)
@@ -124,5 +149,7 @@ def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes:
 def load_splits(comp: Composition, sizes: DatasetSizes, split_ids: dict[str, str]) -> ImitationDataset:
     """The splits ``split_ids`` as they are on disk, no status checks (``load_dataset`` makes them ready first)."""
     splits = {split: Transitions(**storage.load_cache(sid)) for split, sid in split_ids.items()}
-    return ImitationDataset(comp.name, comp, sizes, splits["offline"], splits["expert"],
-                            storage.read_metadata(split_ids["offline"]), split_ids)
+    ds = ImitationDataset(comp.name, comp, sizes, splits["offline"], splits["expert"],
+                          storage.read_metadata(split_ids["offline"]), split_ids)
+    ds._scores()  # the scores that normalise every result: checked before anything trains on the data
+    return ds

@@ -46,9 +46,10 @@ from gymnasium.envs.registration import EnvSpec
 
 from imitate_data import compose, storage
 from imitate_data.collect import Episode, base_seed, mean_return
+from imitate_data.envs import KITCHEN_ENV, EnvironmentRefused, EnvironmentUnavailable, make_env, spec_from_json
 from imitate_data.policies import UniformRandomPolicy
 from imitate_data.registry import (D4RL_REF_SCORES, LEVELS, NAMESPACE, VERSION, Composition, DatasetSizes,
-                                   env_id, parse_name)
+                                   check_name, env_id, parse_name)
 from imitate_data.storage import DatasetError
 
 SOURCES = ("d4rl", "minari")
@@ -60,7 +61,6 @@ D4RL_DIR_ENV = "IMITATE_DATA_D4RL_DIR"
 ANT_V2_OBS_DIM = 111
 ANT_V2_WORLD_CONTACT = slice(27, 33)
 MINARI_MUJOCO_DATASETS = {"random": "simple-v0", "medium": "medium-v0", "expert": "expert-v0"}
-KITCHEN_ENV = "FrankaKitchen-v1"
 NO_SEED = -1  # episode seed attribute when the source recorded none
 NEXT_OBS_TOLERANCE = 1e-5
 
@@ -115,10 +115,6 @@ def robotics_datasets() -> list[str]:
 
 # --- environments ------------------------------------------------------------------------
 
-class EnvironmentUnavailable(RuntimeError):
-    """The environment of a dataset cannot be made here (the data itself still loads)."""
-
-
 @dataclass(frozen=True)
 class EnvSpaces:
     """What ``storage.write_minari_dataset`` needs of an environment, without making it: the
@@ -135,44 +131,20 @@ def spaces_of(dataset_id: str) -> EnvSpaces:
     from minari.serialization import deserialize_space
 
     meta = storage.read_metadata(dataset_id)
-    spec = EnvSpec.from_json(meta["env_spec"]) if "env_spec" in meta else None
-    return EnvSpaces(deserialize_space(meta["observation_space"]), deserialize_space(meta["action_space"]), spec)
-
-
-def make_env(env: str | EnvSpec, **kwargs) -> gym.Env:
-    """``gym.make`` for the environments of imported data, with the failures known here turned
-    into one clear ``EnvironmentUnavailable``: gymnasium-robotics missing, and FrankaKitchen-v1,
-    which fails an assertion with current mujoco releases."""
-    name = env if isinstance(env, str) else env.id
-    try:
-        if isinstance(env, str) and name not in gym.registry:
-            import gymnasium_robotics  # registers the robotics environments
-
-            gym.register_envs(gymnasium_robotics)
-        made = gym.make(env, **kwargs)
-        if name == KITCHEN_ENV:
-            made.reset()  # the kitchen fails in make() or at its first reset, depending on the release
-        return made
-    except ModuleNotFoundError as e:
-        raise EnvironmentUnavailable(f"{name} needs the module {e.name!r}, which is not installed; the robotics "
-                                     "environments come with pip install 'imitate-data[robotics]'.") from e
-    except AssertionError as e:
-        if name != KITCHEN_ENV:
-            raise
-        import mujoco
-
-        raise EnvironmentUnavailable(
-            f"{KITCHEN_ENV} cannot be made with mujoco {mujoco.__version__}: gymnasium-robotics' kitchen fails an "
-            "assertion in mujoco_utils.get_joint_qpos (a known incompatibility with recent mujoco releases). The "
-            "data loads and trains; to evaluate, use an environment with an older mujoco release that "
-            "gymnasium-robotics supports.") from e
+    try:  # parsing imports nothing: the spec is only ever made through envs.make_env
+        spec = EnvSpec.from_json(meta["env_spec"]) if "env_spec" in meta else None
+        return EnvSpaces(deserialize_space(meta["observation_space"]), deserialize_space(meta["action_space"]), spec)
+    except Exception as e:  # noqa: BLE001 - json, EnvSpec and Minari's deserialisers raise several kinds
+        raise DatasetError(f"{dataset_id}: the spaces or env_spec in its metadata.json cannot be read "
+                           f"({type(e).__name__}: {e}).") from None
 
 
 def make_dataset_env(metadata: dict, **kwargs) -> gym.Env:
-    """The environment recorded in an imported dataset's metadata (``ImitationDataset.make_env``)."""
+    """The environment recorded in an imported dataset's metadata (``ImitationDataset.make_env``),
+    made only from a registered id with checked arguments (see ``envs``)."""
     if "env_spec" not in metadata:
         raise EnvironmentUnavailable(f"{metadata.get('dataset_id')} records no environment: its source had none.")
-    return make_env(EnvSpec.from_json(metadata["env_spec"]), **kwargs)
+    return make_env(spec_from_json(metadata["env_spec"], str(metadata.get("dataset_id"))), **kwargs)
 
 
 # --- validation helpers ----------------------------------------------------------------------
@@ -189,6 +161,20 @@ def _check_finite(where: str, key: str, array: np.ndarray) -> None:
     if bad.any():
         raise DatasetError(f"{where}: {key!r} holds NaN or inf (first at row {int(np.flatnonzero(bad)[0])}); "
                            "the file is corrupt: download it again.")
+
+
+def _check_inside(where: str, key: str, array: np.ndarray, space: gym.Space, env_name: str) -> None:
+    """Every row of ``array`` inside the Box ``space`` (what ``verify`` checks later): refused at import."""
+    if not isinstance(space, gym.spaces.Box):
+        return
+    outside = ((array < space.low) | (array > space.high)).reshape(len(array), -1)
+    if outside.any():
+        row, col = (int(i[0]) for i in np.nonzero(outside))
+        value = array.reshape(len(array), -1)[row, col]
+        low, high = space.low.reshape(-1)[col], space.high.reshape(-1)[col]
+        raise DatasetError(f"{where}: {key!r} row {row} column {col} is {value}, outside {env_name}'s {key[:-1]} "
+                           f"space [{low}, {high}] ({int(outside.any(axis=1).sum())} rows are): the data does not "
+                           "come from that environment, or the file is damaged.")
 
 
 def _as_flags(where: str, key: str, array: np.ndarray) -> np.ndarray:
@@ -269,6 +255,7 @@ def read_d4rl(path: str | Path, task: str, *, drop_timeouts: bool = True) -> Imp
             _check_finite(where, key, data[key])
     for key in ("terminals", "timeouts"):
         data[key] = _as_flags(where, key, data[key])
+    _check_inside(where, "actions", data["actions"], env.action_space, env.spec.id)
     notes: dict = {}
     if data["observations"].shape[1] != obs_dim:  # Ant-v2's
         for key in ("observations", "next_observations"):
@@ -370,7 +357,8 @@ def _minari_dataset(dataset_id: str, download: bool):
                            f"`minari download {dataset_id}` or load_dataset(..., download=True) where there is "
                            "internet, or point MINARI_DATASETS_PATH at the root that holds it.")
     try:
-        return minari.load_dataset(dataset_id, download=download)
+        with storage.minari_env():  # Minari reads MINARI_DATASETS_PATH itself: give it the absolute root
+            return minari.load_dataset(dataset_id, download=download)
     except Exception as e:  # Minari's readers and downloaders raise many kinds; name the dataset once
         raise DatasetError(f"{dataset_id} cannot be loaded by Minari ({type(e).__name__}: {e}).") from e
 
@@ -405,6 +393,8 @@ def read_minari(dataset_id: str, *, observation_key: str | None = None, download
         for key, shape in (("observations", (steps + 1, obs_dim)), ("actions", (steps, act_dim)), ("rewards", (steps,))):
             _check_shape(where, key, arrays[key], shape)
             _check_finite(where, key, arrays[key])
+        _check_inside(where, "observations", arrays["observations"], obs_space, dataset_id)
+        _check_inside(where, "actions", arrays["actions"], act_space, dataset_id)
         flags = {}
         for key in ("terminations", "truncations"):
             flags[key] = _as_flags(where, key, np.asarray(raw[key]))
@@ -481,7 +471,7 @@ def namespace(source: str, sizes: DatasetSizes) -> str:
 
 def composition(name: str, source: str) -> tuple[Composition, RoboticsTask | None]:
     """The composition ``name`` names, and its robotics task if it is one (``source="minari"`` only)."""
-    base = name.strip().removesuffix(f"-v{VERSION}")
+    base = check_name(name).strip().removesuffix(f"-v{VERSION}")
     if base in ROBOTICS_COMPOSITIONS:
         if source != "minari":
             raise ValueError(f"{base} is a robotics composition, read from Minari's D4RL ports: use source='minari' "
@@ -527,23 +517,34 @@ def imported_recipe(name: str, source: str, sizes: DatasetSizes = DatasetSizes()
 
 
 def _recorded_recipe(name: str, recorded: dict, split_ids: dict[str, str]) -> compose.SplitRecipe:
-    recipe = recorded["recipe"]
-    return compose.SplitRecipe(name, recipe["offline_source"], recipe["expert_source"],
-                               recipe["expert_trajectories"], recipe["expert_split_steps"], split_ids)
+    try:
+        recipe = recorded["recipe"]
+        rec = compose.SplitRecipe(name, storage.check_dataset_id(recipe["offline_source"]),
+                                  storage.check_dataset_id(recipe["expert_source"]), recipe["expert_trajectories"],
+                                  recipe["expert_split_steps"], split_ids)
+    except (KeyError, TypeError, ValueError) as e:
+        raise DatasetError(f"{split_ids['offline']}: the recipe in its metadata.json is corrupt ({type(e).__name__}: "
+                           f"{e}); import it again.") from None
+    return rec
 
 
-def imported_compositions() -> list[tuple[str, DatasetSizes, compose.SplitRecipe]]:
-    """(source, sizes, recipe) of every import in the Minari root, one metadata read each."""
+def imported_compositions(broken: list[str] | None = None) -> list[tuple[str, DatasetSizes, compose.SplitRecipe]]:
+    """(source, sizes, recipe) of every import in the Minari root, one metadata read each; an
+    import whose metadata cannot be read is skipped, and why is appended to ``broken``."""
     found = []
     root = storage.minari_root()
     for source in SOURCES:
         for offline in sorted(root.glob(f"{NAMESPACE}-{source}*/*/*/offline-v{VERSION}/data/metadata.json")):
-            recorded = storage.read_metadata(offline.parent.parent.relative_to(root).as_posix()).get("imitate_data", {})
-            if recorded.get("kind") == "split" and recorded.get("source") == source:
-                sizes = DatasetSizes(**recorded["sizes"])
-                comp, _ = composition(recorded["composition"], source)
-                split_ids = _split_ids(namespace(source, sizes), comp)
-                found.append((source, sizes, _recorded_recipe(comp.name, recorded, split_ids)))
+            try:
+                recorded = storage.read_metadata(offline.parent.parent.relative_to(root).as_posix()).get("imitate_data", {})
+                if recorded.get("kind") == "split" and recorded.get("source") == source:
+                    sizes = DatasetSizes(**recorded["sizes"])
+                    comp, _ = composition(recorded["composition"], source)
+                    split_ids = _split_ids(namespace(source, sizes), comp)
+                    found.append((source, sizes, _recorded_recipe(comp.name, recorded, split_ids)))
+            except (DatasetError, ValueError, KeyError, TypeError) as e:
+                if broken is not None:
+                    broken.append(f"{offline}: {e}")
     return found
 
 
@@ -604,9 +605,12 @@ def _source_problem(p: _Plan, level: str) -> str | None:
     sid, inp = p.source_ids[level], p.inputs[level]
     if not storage.exists(sid):
         return f"{sid} is not imported"
-    recorded = storage.read_metadata(sid).get("imitate_data", {})
+    meta = storage.read_metadata(sid)
+    recorded = meta.get("imitate_data", {})
     if recorded.get("format") != FORMAT:
         return f"{sid} has import format {recorded.get('format')}, this package writes {FORMAT}"
+    if (problem := compose.metadata_problem(sid, meta)) is not None:
+        return problem
     if not _same_files(recorded.get("inputs", []), inp.files):
         return f"{sid} was imported from other data than {inp.label} (sha256 differs)"
     return None
@@ -615,7 +619,7 @@ def _source_problem(p: _Plan, level: str) -> str | None:
 def status(p: _Plan) -> list[str]:
     """What stands between the inputs and a ready-to-load composition (empty: ready)."""
     problems = [prob for level in p.inputs if (prob := _source_problem(p, level)) is not None]
-    return problems or compose.splits_status(p.recipe)
+    return problems or compose.splits_status(p.recipe, check_sources=False)
 
 
 # --- building --------------------------------------------------------------------------------
@@ -707,19 +711,25 @@ def _score_metadata(p: _Plan, ref: tuple[float, float]) -> dict:
 def build(p: _Plan, progress: bool = True) -> None:
     """Import whichever input is missing or changed, then compose the splits and caches."""
     with storage.file_lock(p.folder / ".lock"):
-        storage.clear_stale_staging(p.folder)
-        storage.clear_stale_staging(p.folder / p.comp.minari_name)
+        storage.clear_stale_staging(p.folder)  # also the caches' .tmp-transitions-* of every split of the task
         _check_same_dims(p)
         stale = [level for level in p.inputs if _source_problem(p, level) is not None]
+        # Room for the imported sources and the caches: about three times the inputs (an upper bound).
+        need = 3 * sum(path.stat().st_size for level in stale for path in p.inputs[level].files) + (1 << 20)
+        storage.check_folder(p.folder, "the Minari root folder", need,
+                             f"Point {storage.ROOT_ENV} at a folder with more room (now {storage.minari_root()}).")
         loaded = {level: _read(p, level) for level in stale}
         expert_id = p.source_ids[p.expert_level]
         if p.expert_level in loaded:
             expert = loaded[p.expert_level]
             ref, how = _reference(p, expert, progress)
+            storage.reference_scores({"ref_min_score": ref[0], "ref_max_score": ref[1]}, p.inputs[p.expert_level].label,
+                                     fix=f"(ref_min_score: {how['ref_min_score']}; ref_max_score: "
+                                         f"{how['ref_max_score']}.) Nothing was imported.")
             note, approximate = _evaluation_note(p, _env_name(p, expert.spaces))
         else:  # measured once, when the expert data was imported
             recorded = storage.read_metadata(expert_id)
-            ref, how = (recorded["ref_min_score"], recorded["ref_max_score"]), recorded["imitate_data"]["reference_scores"]
+            ref, how = storage.reference_scores(recorded, expert_id), recorded["imitate_data"]["reference_scores"]
             note, approximate = recorded["imitate_data"]["evaluation_note"], recorded["imitate_data"]["approximate_scores"]
         common = {"format": FORMAT, "package_version": compose.package_version(), "source": p.source,
                   "task": p.comp.task, "sizes": asdict(p.sizes), "evaluation_note": note,

@@ -18,10 +18,13 @@ recomputes every digest from the bytes.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import hashlib
 import json
+import math
 import os
+import re
 import shutil
 import tempfile
 import uuid
@@ -49,30 +52,140 @@ class DatasetError(RuntimeError):
     """A dataset on disk is missing, corrupt, truncated or of another version."""
 
 
-def atomic_torch_save(obj, path: Path) -> None:
-    """``torch.save`` to a temporary file in the same folder, fsync, then rename over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+class StorageError(DatasetError):
+    """A folder cannot be written: read-only, not a folder, or without the free space needed."""
+
+
+_NOT_WRITABLE = {errno.EROFS: "the file system is read-only", errno.EACCES: "permission denied",
+                 errno.EPERM: "operation not permitted"}
+
+
+def storage_error(path: Path, e: OSError, what: str = "", fix: str = "") -> StorageError:
+    """An OSError met while writing ``path`` as one message naming the path and what is needed."""
+    what = f"{what} " if what else ""
+    if e.errno == errno.ENOSPC or e.errno == getattr(errno, "EDQUOT", -1):
+        need = "free space on that disk (or a quota raise)"
+    elif e.errno in _NOT_WRITABLE:
+        need = f"write access ({_NOT_WRITABLE[e.errno]})"
+    elif e.errno in (errno.ENOTDIR, errno.EEXIST):
+        need = "a folder there, but a file is in the way"
+    else:
+        need = f"a writable folder ({e.strerror or e})"
+    return StorageError(f"Cannot write {what}{path}: it needs {need}.{' ' + fix if fix else ''}")
+
+
+@contextlib.contextmanager
+def writing(path: Path, what: str = "", fix: str = "") -> Iterator[None]:
+    """Turn the OSErrors of a write under ``path`` (full disk, read-only, not a folder) into a ``StorageError``."""
     try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp's 0600 would keep shipped checkpoints from other users
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        yield
+    except StorageError:
         raise
+    except OSError as e:
+        if e.errno is None:
+            raise
+        raise storage_error(Path(getattr(e, "filename", None) or path), e, what, fix) from e
+
+
+def file_mode() -> int:
+    """The mode the umask gives a new file (0o666 & ~umask): what ``open`` would create."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def check_folder(path: Path, what: str, need_bytes: int = 0, fix: str = "") -> Path:
+    """Create ``path`` if needed and check that it is a writable folder with ``need_bytes`` free;
+    else a ``StorageError`` naming the path and what is needed."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise StorageError(f"{what} {path} is a file, not a folder: name a folder (it is created if missing)."
+                           + (f" {fix}" if fix else ""))
+    with writing(path, what, fix):
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    if need_bytes:
+        free = shutil.disk_usage(path).free
+        if free < need_bytes:
+            raise StorageError(f"{what} {path} has {free / 1e6:,.1f} MB free, but this needs about "
+                               f"{need_bytes / 1e6:,.1f} MB: free space there, or write elsewhere."
+                               + (f" {fix}" if fix else ""))
+    return path
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    """``torch.save`` to a temporary file in the same folder, fsync, then rename over ``path``
+    (the file gets the mode the umask gives new files)."""
+    path = Path(path)
+    with writing(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(obj, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.chmod(tmp, file_mode())  # not mkstemp's 0600: shipped checkpoints are read by other users
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+
+ROOT_ENV = "MINARI_DATASETS_PATH"
+_RESOLVED_ROOTS: dict[str, Path] = {}
+# A path component of a dataset id: what Minari ids are made of, and nothing that climbs out.
+_ID_PART = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*\Z")
+_ID_LAST = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*-v[0-9]+\Z")
+MAX_ID_LENGTH = 200
 
 
 def minari_root() -> Path:
-    """``$MINARI_DATASETS_PATH`` or Minari's default ``~/.minari/datasets``, read at each call."""
-    return Path(os.environ.get("MINARI_DATASETS_PATH", Path.home() / ".minari" / "datasets"))
+    """``$MINARI_DATASETS_PATH`` (an empty value means the default), else Minari's default
+    ``~/.minari/datasets``; always absolute. A relative value is resolved against the working
+    folder the first time it is seen and keeps that meaning for the life of the process."""
+    raw = os.environ.get(ROOT_ENV, "")
+    if not raw.strip():
+        return Path.home().absolute() / ".minari" / "datasets"
+    if raw not in _RESOLVED_ROOTS:
+        _RESOLVED_ROOTS[raw] = Path(os.path.abspath(os.path.expanduser(raw)))
+    return _RESOLVED_ROOTS[raw]
+
+
+@contextlib.contextmanager
+def minari_env(root: Path | None = None) -> Iterator[Path]:
+    """``$MINARI_DATASETS_PATH`` set to ``root`` (default: ``minari_root()``, absolute) while Minari's own
+    functions run, which read the variable themselves (an empty or relative value breaks them)."""
+    root = Path(os.path.abspath(os.path.expanduser(root))) if root is not None else minari_root()
+    old = os.environ.get(ROOT_ENV)
+    os.environ[ROOT_ENV] = str(root)
+    try:
+        yield root
+    finally:
+        if old is None:
+            os.environ.pop(ROOT_ENV, None)
+        else:
+            os.environ[ROOT_ENV] = old
+
+
+def check_dataset_id(dataset_id: object) -> str:
+    """``dataset_id`` if it is a Minari id that stays inside the root (``namespace/.../name-vN``,
+    parts of letters, digits, '-' and '_'), else a ValueError saying what is wrong."""
+    if not isinstance(dataset_id, str):
+        raise ValueError(f"A dataset id must be a string, not {type(dataset_id).__name__} ({dataset_id!r}).")
+    parts = dataset_id.split("/")
+    bad = [p for p in parts[:-1] if not _ID_PART.match(p)]
+    if len(dataset_id) > MAX_ID_LENGTH or bad or not _ID_LAST.match(parts[-1]):
+        raise ValueError(f"Bad dataset id {dataset_id!r}: use NAMESPACE/.../NAME-vN of at most {MAX_ID_LENGTH} "
+                         "characters, each part made of letters, digits, '-' and '_' and starting with a letter or "
+                         "digit (no '.', '..', '+', spaces or empty parts), e.g. mine/hopper-mix/offline-v0.")
+    return dataset_id
 
 
 def dataset_path(dataset_id: str) -> Path:
-    return minari_root() / dataset_id
+    return minari_root() / check_dataset_id(dataset_id)
 
 
 def exists(dataset_id: str) -> bool:
@@ -82,8 +195,10 @@ def exists(dataset_id: str) -> bool:
 @contextlib.contextmanager
 def file_lock(path: Path) -> Iterator[None]:
     """An exclusive ``flock`` on ``path``: the second builder waits, then finds the work done."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as handle:
+    with writing(path.parent, "the lock of", f"Point {ROOT_ENV} at a writable folder (now {minari_root()})."):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(path, "a")
+    with handle:
         fcntl.flock(handle, fcntl.LOCK_EX)
         try:
             yield
@@ -109,10 +224,12 @@ def staging_dir(final: Path) -> Iterator[Path]:
 
 
 def clear_stale_staging(folder: Path) -> None:
-    """Remove staging folders left by killed builds (call while holding the task's lock)."""
-    if folder.is_dir():
-        for stale in folder.glob(".tmp-*"):
-            shutil.rmtree(stale, ignore_errors=True)
+    """Remove the staging folders left by killed builds anywhere under ``folder`` (datasets and
+    the transition caches inside them; call while holding the lock that covers ``folder``)."""
+    for parent, dirs, _ in os.walk(folder):
+        for name in [d for d in dirs if d.startswith(".tmp-")]:
+            shutil.rmtree(Path(parent) / name, ignore_errors=True)
+            dirs.remove(name)
 
 
 def episode_digest(observations, actions, rewards, terminations, truncations) -> str:
@@ -148,7 +265,7 @@ def write_minari_dataset(dataset_id: str, env: gym.Env, metadata: dict,
     from minari.dataset.minari_storage import MinariStorage
 
     final = dataset_path(dataset_id)
-    with staging_dir(final) as tmp:
+    with writing(final, "dataset"), staging_dir(final) as tmp:
         data = tmp / "data"
         storage = MinariStorage.new(data, observation_space=env.observation_space,
                                     action_space=env.action_space, env_spec=env.spec)
@@ -178,16 +295,76 @@ def write_minari_dataset(dataset_id: str, env: gym.Env, metadata: dict,
             "content_sha256": content_digest(digests),
         })
         storage.update_metadata({"dataset_size": storage.get_size()})
+        written = json.loads((data / "metadata.json").read_text())  # the values as JSON gives them back
+        storage.update_metadata({"metadata_sha256": metadata_digest(written)})
+
+
+# The metadata that decides results (what the data is, its spaces and environment, the
+# reference scores that normalise every score, the recipe and provenance): covered by
+# ``metadata_sha256``, checked wherever a dataset is used. Datasets written before this
+# checksum existed have none; their scores are still validated and compared with their sources'.
+METADATA_CHECKED = ("dataset_id", "total_episodes", "total_steps", "content_sha256", "observation_space",
+                    "action_space", "env_spec", "ref_min_score", "ref_max_score", "d4rl_ref_min_score",
+                    "d4rl_ref_max_score", "num_episodes_average_score", "imitate_data")
+_REQUIRED = {"content_sha256": str, "total_steps": int, "total_episodes": int}
+
+
+def metadata_digest(metadata: dict) -> str:
+    """sha256 of the ``METADATA_CHECKED`` entries (a deleted entry changes it too)."""
+    picked = {key: metadata[key] for key in METADATA_CHECKED if key in metadata}
+    return hashlib.sha256(json.dumps(picked, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def metadata_problem(dataset_id: str, metadata: dict) -> str | None:
+    """None if the checked metadata matches its ``metadata_sha256`` (or predates it), else why not."""
+    recorded = metadata.get("metadata_sha256")
+    if recorded is None:
+        return None
+    if recorded != metadata_digest(metadata):
+        return (f"{dataset_id}: metadata.json was edited or damaged (its reference scores, spaces, environment "
+                "or recipe no longer match its metadata_sha256)")
+    return None
 
 
 def read_metadata(dataset_id: str) -> dict:
     path = dataset_path(dataset_id) / "data" / "metadata.json"
     try:
-        return json.loads(path.read_text())
+        metadata = json.loads(path.read_text())
     except FileNotFoundError:
         raise DatasetError(f"{dataset_id} is not built ({path} is missing).") from None
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path} is corrupt ({e}).") from None
+    except OSError as e:
+        raise DatasetError(f"{path} cannot be read ({e}).") from None
+    if not isinstance(metadata, dict):
+        raise DatasetError(f"{path} is corrupt: it holds a JSON {type(metadata).__name__}, not an object.")
+    for key, kind in _REQUIRED.items():
+        value = metadata.get(key)
+        if isinstance(value, bool) or not isinstance(value, kind):
+            what = "is missing" if key not in metadata else f"is {value!r}, not a {kind.__name__}"
+            raise DatasetError(f"{path} is corrupt: {key} {what}.")
+    if not isinstance(metadata.get("imitate_data", {}), dict):
+        raise DatasetError(f"{path} is corrupt: imitate_data is not an object.")
+    return metadata
+
+
+def reference_scores(metadata: dict, where: str, keys: tuple[str, str] = ("ref_min_score", "ref_max_score"),
+                     fix: str = "") -> tuple[float, float]:
+    """``metadata``'s (min, max) reference scores, checked: both present, finite, max > min
+    (else every normalised score would be infinite, NaN or inverted)."""
+    fix = f" {fix}" if fix else ""
+    values = []
+    for key in keys:
+        if key not in metadata:
+            raise DatasetError(f"{where}: its metadata has no {key}, which normalises every score.{fix}")
+        value = metadata[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise DatasetError(f"{where}: {key} is {value!r}, not a finite number.{fix}")
+        values.append(float(value))
+    if not values[1] > values[0]:
+        raise DatasetError(f"{where}: {keys[1]} ({values[1]}) must exceed {keys[0]} ({values[0]}), or normalised "
+                           f"scores are infinite or inverted.{fix}")
+    return values[0], values[1]
 
 
 def episode_attrs(dataset_id: str) -> list[dict]:
@@ -211,6 +388,36 @@ def read_episode(group: h5py.Group) -> dict[str, np.ndarray]:
     return {key: group[key][()] for key in EPISODE_KEYS}
 
 
+def structure_problem(dataset_id: str, metadata: dict) -> str | None:
+    """Cheap (no episode is read, no link followed): the HDF5 file opens and holds the episodes
+    its metadata counts. None: fine."""
+    try:
+        with open_hdf5(dataset_id) as f:
+            n = len(f)
+    except DatasetError as e:
+        return str(e)
+    if n != metadata["total_episodes"]:
+        return f"{dataset_id}: {n} episodes, metadata says {metadata['total_episodes']}"
+    return None
+
+
+def own_episodes_problem(dataset_id: str) -> str | None:
+    """The episodes stored in the file itself (not links to a source) against their sha256: the
+    check of a small split such as the expert split. None: fine."""
+    try:
+        with open_hdf5(dataset_id) as f:
+            for i in range(len(f)):
+                if isinstance(f.get(f"episode_{i}", getlink=True), h5py.ExternalLink):
+                    continue
+                group = f[f"episode_{i}"]
+                episode = read_episode(group)
+                if episode_digest(*(episode[key] for key in EPISODE_KEYS)) != group.attrs.get("sha256"):
+                    return f"{dataset_id} episode {i}: data does not match its sha256"
+    except (DatasetError, KeyError, OSError) as e:
+        return f"{dataset_id}: unreadable ({e})"
+    return None
+
+
 class EpisodeGroups:
     """``groups[i]``: the dataset's episode ``i`` (an HDF5 group); ``len(groups)``: how many
     the file holds. External links resolve through files opened once each (HDF5 would
@@ -228,7 +435,10 @@ class EpisodeGroups:
         if not isinstance(link, h5py.ExternalLink):
             return self._f[f"episode_{i}"]
         if link.filename not in self._targets:
-            path = (self._folder / link.filename).resolve()
+            path = Path(os.path.normpath(self._folder / link.filename))
+            if not path.is_relative_to(minari_root()):
+                raise DatasetError(f"{self._dataset_id} episode {i} links to {path}, outside the Minari root "
+                                   f"{minari_root()}: the file is corrupt or was not written by imitate-data.")
             try:
                 self._targets[link.filename] = self._stack.enter_context(h5py.File(path, "r"))
             except (OSError, ValueError) as e:
@@ -264,10 +474,14 @@ def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
             "initial_observations": np.empty((n_episodes, obs_dim), np.float32),
         }
         t = 0
+        digests, damaged = [], None  # the Minari files are checked as they are read (a few % of the pass)
         for i in tqdm(range(n_episodes), desc=f"flatten {dataset_id}", disable=not progress,
                       leave=False, dynamic_ncols=True):
             episode_group = groups[i]
             episode = read_episode(episode_group)
+            digests.append(episode_digest(*(episode[key] for key in EPISODE_KEYS)))
+            if damaged is None and digests[-1] != episode_group.attrs.get("sha256"):
+                damaged = i
             steps = len(episode["rewards"])
             if t + steps > n:
                 raise DatasetError(f"{dataset_id}: episodes hold more steps than total_steps={n}.")
@@ -287,6 +501,12 @@ def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
         if not np.isfinite(out[key]).all():
             bad = int(np.flatnonzero(~np.isfinite(out[key]).reshape(n, -1).all(1))[0])
             raise DatasetError(f"{dataset_id}: {key} holds NaN or inf (first at transition {bad}).")
+    if damaged is not None or content_digest(digests) != metadata["content_sha256"]:
+        where = f"episode {damaged} does not match its sha256" if damaged is not None else \
+            "its episodes do not match its content_sha256"
+        raise DatasetError(f"{dataset_id}: {where}: the Minari data is damaged. `imitate-data verify "
+                           f"{metadata.get('imitate_data', {}).get('composition', 'NAME')}` names what and how to "
+                           "repair it.")
     return out
 
 
@@ -300,12 +520,13 @@ def sha256_file(path: Path) -> str:
 
 def write_cache(dataset_id: str, arrays: dict[str, np.ndarray]) -> None:
     """Store flat arrays as ``.npy`` files beside the Minari data, with a manifest naming the
-    dataset checksum they were made from and a sha256 per file."""
+    dataset checksum they were made from and a sha256 per file (and the verified stamp)."""
     content_sha256 = read_metadata(dataset_id)["content_sha256"]
     n = len(arrays["rewards"])
     block = np.concatenate([arrays[k].reshape(n, -1) for k in PACKED_KEYS], axis=1, dtype=np.float32)
     contents = {"transitions": block, **{k: arrays[k] for k in CACHE_FILES[1:]}}
-    with staging_dir(dataset_path(dataset_id) / CACHE_DIR) as tmp:
+    final = dataset_path(dataset_id) / CACHE_DIR
+    with writing(final, "the transition cache"), staging_dir(final) as tmp:
         files = {}
         for key, array in contents.items():
             np.save(tmp / f"{key}.npy", array)
@@ -313,39 +534,134 @@ def write_cache(dataset_id: str, arrays: dict[str, np.ndarray]) -> None:
                           "sha256": sha256_file(tmp / f"{key}.npy")}
         manifest = {"format": CACHE_FORMAT, "content_sha256": content_sha256, "files": files}
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    # Hashed as they were written (under the builder's lock): stamp them as verified.
+    text = (final / "manifest.json").read_text()
+    _record_verified(final, _stamp(final, text, [f"{key}.npy" for key in files]))
 
 
-def cache_status(dataset_id: str) -> str | None:
-    """None if the cache matches the dataset, else why not (cheap: no file is hashed)."""
-    folder = dataset_path(dataset_id) / CACHE_DIR
+# --- integrity of the transition cache on load -----------------------------------------------
+# Hashing the cache at every load would cost about as much as reading it (a 1.2M-transition
+# Hopper cache is 125 MB, Ant's 1 GB); instead each file's sha256 is checked once and a stamp
+# records the (inode, size, mtime, ctime) it had then. Any write to a file, a copy, or an
+# mtime set back by hand changes the key (ctime cannot be set), and the next load hashes the
+# files again. See benchmarks/bench_load.py for both costs.
+STAMP_FILE = "verified.json"
+_VERIFIED: dict[str, dict] = {}  # cache folder -> stamp, checked in this process (read-only roots)
+
+
+def _file_key(path: Path) -> list[int]:
+    st = path.stat()
+    return [st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+
+
+def _stamp(folder: Path, manifest_text: str, names: list[str]) -> dict:
+    return {"manifest_sha256": hashlib.sha256(manifest_text.encode()).hexdigest(),
+            "files": {name: _file_key(folder / name) for name in names}}
+
+
+def _record_verified(folder: Path, stamp: dict) -> None:
+    _VERIFIED[str(folder)] = stamp
+    tmp = None
+    try:  # best effort: a read-only root keeps the check in this process only
+        fd, tmp = tempfile.mkstemp(prefix=f".{STAMP_FILE}.", suffix=".tmp", dir=folder)
+        with os.fdopen(fd, "w") as f:
+            json.dump(stamp, f)
+        os.chmod(tmp, file_mode())
+        os.replace(tmp, folder / STAMP_FILE)
+    except OSError:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def _read_manifest(folder: Path) -> tuple[dict | None, str | None, str]:
+    """(manifest, problem, text): the manifest if it is well formed, else the problem."""
     try:
-        manifest = json.loads((folder / "manifest.json").read_text())
+        text = (folder / "manifest.json").read_text()
+        manifest = json.loads(text)
+        files = manifest["files"]
+        for key in CACHE_FILES:
+            spec = files[key]
+            np.dtype(spec["dtype"])
+            if not all(isinstance(d, int) for d in spec["shape"]) or not isinstance(spec["sha256"], str):
+                raise TypeError(f"the entry of {key} is malformed")
+        if set(files) != set(CACHE_FILES):
+            raise KeyError(sorted(set(files) ^ set(CACHE_FILES)))
     except FileNotFoundError:
-        return "missing"
-    except json.JSONDecodeError:
-        return "manifest.json is corrupt"
+        return None, "missing", ""
+    except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError) as e:
+        return None, f"manifest.json is corrupt ({type(e).__name__}: {e})", ""
+    return manifest, None, text
+
+
+def cache_status(dataset_id: str, check_files: bool = True) -> str | None:
+    """None if the cache matches the dataset, else why not. ``check_files``: also check the
+    files' sha256 (once; then only their stat key, see ``STAMP_FILE``)."""
+    folder = dataset_path(dataset_id) / CACHE_DIR
+    manifest, problem, text = _read_manifest(folder)
+    if problem is not None:
+        return problem
+    return _cache_problem(dataset_id, folder, manifest, text, check_files)
+
+
+def _cache_problem(dataset_id: str, folder: Path, manifest: dict, text: str, check_files: bool) -> str | None:
     if manifest.get("format") != CACHE_FORMAT:
         return f"cache format {manifest.get('format')} != {CACHE_FORMAT}"
     if manifest.get("content_sha256") != read_metadata(dataset_id)["content_sha256"]:
         return "made from other data (checksum differs)"
     for key, spec in manifest["files"].items():
         path = folder / f"{key}.npy"
-        if not path.exists():
+        if not path.is_file():
             return f"{path.name} is missing"
         expected = np.dtype(spec["dtype"]).itemsize * int(np.prod(spec["shape"]))
         if path.stat().st_size < expected:
             return f"{path.name} is truncated ({path.stat().st_size} < {expected} bytes)"
+    if not check_files:
+        return None
+    names = [f"{key}.npy" for key in CACHE_FILES]
+    current = _stamp(folder, text, names)
+    if _VERIFIED.get(str(folder)) == current:
+        return None
+    try:
+        recorded = json.loads((folder / STAMP_FILE).read_text())
+    except (OSError, ValueError):
+        recorded = None
+    if recorded == current:
+        _VERIFIED[str(folder)] = current
+        return None
+    for key, spec in manifest["files"].items():
+        if sha256_file(folder / f"{key}.npy") != spec["sha256"]:
+            return f"{key}.npy does not match its sha256 (damaged or edited since it was written)"
+    if _stamp(folder, text, names) == current:  # unchanged while it was hashed
+        _record_verified(folder, current)
     return None
 
 
+def cache_fix(dataset_id: str) -> str:
+    """How to remake a damaged cache: it is derived from the (verified) Minari files."""
+    name = read_metadata(dataset_id).get("imitate_data", {}).get("composition", "NAME")
+    return (f"The cache is derived data: load_dataset(..., build=True) or `imitate-data build {name}` (with the "
+            "--sizes/--source the dataset was built with) remakes it from the Minari files.")
+
+
 def load_cache(dataset_id: str) -> dict[str, np.ndarray]:
-    """Memory-map the cache (call after ``cache_status`` returned None)."""
+    """Memory-map the cache, after checking it (``cache_status``; cheap once verified)."""
     folder = dataset_path(dataset_id) / CACHE_DIR
+    manifest, problem, text = _read_manifest(folder)
+    if problem is None:
+        problem = _cache_problem(dataset_id, folder, manifest, text, check_files=True)
+    if problem is not None:
+        raise DatasetError(f"{dataset_id} transition cache: {problem}. {cache_fix(dataset_id)}")
+    specs = manifest["files"]
     try:
         # Plain ndarray views of the maps: indexing a np.memmap subclass costs more per batch.
         arrays = {key: np.load(folder / f"{key}.npy", mmap_mode="r").view(np.ndarray) for key in CACHE_FILES}
-    except (ValueError, OSError) as e:
-        raise DatasetError(f"{folder} is corrupt ({e}).") from None
+    except Exception as e:  # noqa: BLE001 - a damaged .npy header raises ValueError, SyntaxError, TokenError...
+        raise DatasetError(f"{folder} is corrupt ({type(e).__name__}: {e}). {cache_fix(dataset_id)}") from None
+    for key, array in arrays.items():
+        if list(array.shape) != list(specs[key]["shape"]) or str(array.dtype) != specs[key]["dtype"]:
+            raise DatasetError(f"{folder / key}.npy holds {array.dtype} {array.shape}, its manifest says "
+                               f"{specs[key]['dtype']} {tuple(specs[key]['shape'])}. {cache_fix(dataset_id)}")
     block = arrays.pop("transitions")
     obs_dim = arrays["initial_observations"].shape[1]
     act_dim = block.shape[1] - 2 * obs_dim - 1
@@ -357,9 +673,9 @@ def load_cache(dataset_id: str) -> dict[str, np.ndarray]:
 
 
 def verify_cache_files(dataset_id: str) -> list[str]:
-    """Hash every cache file against its manifest; returns the problems found."""
+    """Hash every cache file against its manifest (whatever the stamp says); returns the problems found."""
     folder = dataset_path(dataset_id) / CACHE_DIR
-    status = cache_status(dataset_id)
+    status = cache_status(dataset_id, check_files=False)
     if status is not None:
         return [f"transition cache: {status}"]
     manifest = json.loads((folder / "manifest.json").read_text())

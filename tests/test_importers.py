@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -343,14 +344,17 @@ def episodes(rng, n: int, steps: int, obs_dim: int, act_dim: int, end: str = "tr
 def test_minari_mujoco_with_measured_reference_scores(fresh_root):
     rng = np.random.default_rng(0)
     spec = gym.spec("Hopper-v5")
-    write_minari("mujoco/hopper/expert-v0", episodes(rng, 205, 6, 11, 3), box(11), box(3, 1), spec)
+    expert = episodes(rng, 205, 6, 11, 3)
+    for e in expert:  # an expert above random actions (reference scores need max > min)
+        e["rewards"] = e["rewards"] + 100.0
+    write_minari("mujoco/hopper/expert-v0", expert, box(11), box(3, 1), spec)
     write_minari("mujoco/hopper/simple-v0", episodes(rng, 4, 20, 11, 3, "terminations"), box(11), box(3, 1), spec)
     ds = load_dataset("hopper-random+expert", source="minari", progress=False)
     assert ds.offline.num_episodes == 204 and int(ds.offline.is_expert.sum()) == 1200 and len(ds.expert) == 1000
     assert int(ds.offline.terminals.sum()) == 4
     how = ds.metadata["imitate_data"]["reference_scores"]
     assert how["ref_min_score"].startswith("measured") and "mujoco/hopper/expert-v0" in how["ref_max_score"]
-    expert_returns = [e["rewards"].astype(np.float32).sum(dtype=np.float64) for e in episodes(np.random.default_rng(0), 205, 6, 11, 3)]
+    expert_returns = [e["rewards"].astype(np.float32).sum(dtype=np.float64) for e in expert]
     assert ds.ref_max_score == pytest.approx(np.mean(expert_returns), rel=1e-5)
     assert 0 < ds.ref_min_score < 100  # uniform random actions on Hopper-v5 fall within ~20 steps
     assert ds.source == "minari" and not ds.approximate_scores and "simple-v0" in ds.evaluation_note
@@ -456,10 +460,16 @@ def test_cli_exports_imported_data(root, d4rl_dir, tmp_path, capsys):
     assert "--file: bad item 'random'" in capsys.readouterr().err
 
 
-def test_an_environment_that_cannot_be_made_says_what_to_install():
+def test_an_environment_that_cannot_be_made_says_what_to_install(monkeypatch):
+    # The entry point a spec names is never imported (data never runs code): only the registry's is.
     spec = EnvSpec(id="AdroitHandPen-v1", entry_point="no_such_robotics_package.adroit:AdroitHandPenEnv")
-    with pytest.raises(EnvironmentUnavailable, match=r"needs the module 'no_such_robotics_package'.*imitate-data\[robotics\]"):
+    with pytest.raises(EnvironmentUnavailable, match=r"AdroitHandPen-v1"):
         make_env(spec)
+    # Without gymnasium-robotics the robotics ids are not registered: the error says what to install.
+    monkeypatch.setitem(sys.modules, "gymnasium_robotics", None)
+    monkeypatch.delitem(gym.registry, "AdroitHandPen-v1", raising=False)
+    with pytest.raises(EnvironmentUnavailable, match=r"needs the module 'gymnasium_robotics'.*imitate-data\[robotics\]"):
+        make_env("AdroitHandPen-v1")
 
 
 def test_cli_builds_lists_describes_and_verifies_imported_data(fresh_root, d4rl_dir, capsys):
