@@ -480,11 +480,11 @@ def test_an_out_that_is_a_file_or_unwritable_is_refused_before_training(make, sm
 # --- options of every algorithm: types from the annotations, ranges next to the fields ------------
 
 @pytest.mark.parametrize("name, options, message", [
-    ("recoil", {"standardize": "no"}, "recoil: standardize must be True or False; got 'no'"),
+    ("recoil-eq15", {"standardize": "no"}, "recoil-eq15: standardize must be True or False; got 'no'"),
     ("bc", {"lr": 1e400}, "bc: lr must be a finite number; got inf"),
-    ("recoil", {"hidden": 0}, "recoil: hidden must be >= 1"),
-    ("recoil", {"beta": 2}, "recoil: beta must be > 0 and < 1; got 2"),
-    ("recoil", {"beta": 0}, "recoil: beta must be > 0 and < 1; got 0"),
+    ("recoil-eq15", {"hidden": 0}, "recoil-eq15: hidden must be >= 1"),
+    ("recoil-eq15", {"beta": 2}, "recoil-eq15: beta must be > 0 and < 1; got 2"),
+    ("recoil-eq15", {"beta": 0}, "recoil-eq15: beta must be > 0 and < 1; got 0"),
     ("bc", {"lr": "abc"}, "bc: lr must be a finite number; got 'abc'"),
     ("bc", {"batch_size": 0}, "bc: batch_size must be >= 1"),
     ("bc", {"batch_size": -1}, "bc: batch_size must be >= 1"),
@@ -492,7 +492,8 @@ def test_an_out_that_is_a_file_or_unwritable_is_refused_before_training(make, sm
     ("smodice", {"gamma": 1.0}, "smodice: gamma must be >= 0 and < 1"),
     ("rce", {"policy_freq": 0}, "rce: policy_freq must be >= 1"),
     ("iqlearn", {"value_term": "vo"}, "iqlearn: value_term must be one of v0, value_expert, value"),
-    ("recoil-released", {"tau": float("nan")}, "recoil-released: tau must be a finite number"),
+    ("recoil", {"tau": float("nan")}, "recoil: tau must be a finite number"),
+    ("recoil", {"temperature": 0}, "recoil: temperature must be > 0"),
     ("oril", {"disc_steps": True}, "oril: disc_steps must be an integer; got True"),
 ])
 def test_bad_options_are_clear_errors_before_anything_runs(name, options, message, small_dataset):
