@@ -131,7 +131,7 @@ def plot(task: str, tried: list[dict]) -> None:
         ax_q.plot(r["records"]["step"], r["records"]["q_max_abs"], marker=".", label=label)
         ax_loss.plot(r["records"]["step"], r["records"]["critic_loss"], marker=".", label=label)
     ax_q.axhline(1.1 * ReCOIL.Config.expert_q, color="k", ls="--", lw=0.8)
-    ax_q.set_yscale("symlog", linthresh=10)
+    ax_q.set_yscale("log")
     ax_loss.set_yscale("log")
     for ax, title in ((ax_q, "max |Q| of the target twin"), (ax_loss, "critic loss")):
         ax.set_xlabel("critic updates")
