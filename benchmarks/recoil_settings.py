@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 from pathlib import Path
 
 import torch
@@ -30,6 +29,7 @@ from tqdm import tqdm
 from agents.data import prepare
 from agents.loop import compile_losses
 from agents.recoil import TEMPERATURES, ReCOIL, critic_diverged
+from agents.sweep import write_json
 from imitate_data import load_dataset
 from imitate_data.storage import atomic_torch_save
 
@@ -42,13 +42,16 @@ def setting_name(temperature: float, layernorm: bool) -> str:
     return f"temp{temperature:g}-ln{int(layernorm)}"
 
 
+def result_path(task: str, temperature: float, layernorm: bool) -> Path:
+    return RESULTS / task / f"{setting_name(temperature, layernorm)}.json"
+
+
 def run_setting(task: str, temperature: float, layernorm: bool, steps: int, record_every: int,
                 precision: str, seed: int = 0) -> dict:
     """Critic-only updates until the rule fails or ``steps``; resumable. Returns the result."""
-    name = setting_name(temperature, layernorm)
-    result_path = RESULTS / task / f"{name}.json"
-    if result_path.exists():
-        return json.loads(result_path.read_text())
+    name, path = setting_name(temperature, layernorm), result_path(task, temperature, layernorm)
+    if path.exists():
+        return json.loads(path.read_text())
     dataset = load_dataset(f"{task}-random+expert")
     cfg = ReCOIL.Config(temperature=temperature, layernorm=layernorm)
     torch.manual_seed(seed)
@@ -73,7 +76,7 @@ def run_setting(task: str, temperature: float, layernorm: bool, steps: int, reco
     while step < steps and reason is None:
         sums = {k: 0.0 for k in ("critic_loss", "value_loss", "v_mean", "q_expert_mean")}
         q_max = 0.0
-        for i in range(record_every):
+        for _ in range(record_every):
             batch = data.sample(agent.batch_sizes, generator, agent.batch_keys)
             with autocast:
                 logs = agent.update(batch, train_policy=False)
@@ -95,10 +98,7 @@ def run_setting(task: str, temperature: float, layernorm: bool, steps: int, reco
     result = {"task": task, "dataset": dataset.name, "temperature": temperature, "layernorm": layernorm,
               "seed": seed, "precision": precision, "steps": steps, "record_every": record_every,
               "passed": reason is None, "reason": reason, "records": records}
-    result_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = result_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, result_path)
+    write_json(result, path)
     return result
 
 
@@ -109,8 +109,7 @@ def choose(task: str, steps: int, record_every: int, precision: str,
     tried = []
     for layernorm in (False, True):
         for temperature in TEMPERATURES:
-            path = RESULTS / task / f"{setting_name(temperature, layernorm)}.json"
-            if not run and not path.exists():
+            if not run and not result_path(task, temperature, layernorm).exists():
                 return None, tried
             result = run_setting(task, temperature, layernorm, steps, record_every, precision)
             tried.append(result)
