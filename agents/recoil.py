@@ -55,18 +55,25 @@ TEMPERATURES = (2.5, 5.0, 10.0, 20.0)  # the released README's ladder: raise unt
 
 
 def critic_diverged(steps: list[int], q_max_abs: list[float], critic_loss: list[float],
-                    expert_q: float = 200.0, warmup: int = 20_000) -> str | None:
+                    expert_q: float = 200.0, warmup: int = 20_000, growth: float = 1.25) -> str | None:
     """The released README's rule ("raise the temperature until the Q functions stop diverging")
     as a test on a critic run's records (one per interval), checked at every record. Diverged
     if: a max |Q| is not finite; the critic loss at the last record is over ten times its value
-    at the record nearest half-way; or, after ``warmup`` updates, the last max |Q| exceeds 1.1 x
-    the largest value a bounded Q can take (``expert_q`` = 2 / (1 - gamma)) and is still above
-    its value half-way: Q growing past its bound. A max over a batch that stays above the bound
-    while it falls is an overestimate being corrected, not divergence (hopper's runs: 590 -> 470
-    over 10k..20k updates at every temperature while the loss fell). The warm-up is the time the
-    fixed targets need to reach every state: about 1 / (1 - gamma) backups, each followed by the
-    target twin over about 1 / tau updates (100 x 200 = 20k at the released gamma and tau).
-    Returns the reason, or None while it holds."""
+    at the record nearest half-way; after ``warmup`` updates, a max |Q| over ten times the
+    largest value a bounded Q can take (``expert_q`` = 2 / (1 - gamma)); or, once the half-way
+    record is itself past the warm-up, the last max |Q| is above 1.1 x that bound and more than
+    ``growth`` times its half-way value: Q growing past its bound.
+
+    The warm-up is the time the fixed targets need to reach every state: about 1 / (1 - gamma)
+    backups, each followed by the target twin over about 1 / tau updates (100 x 200 = 20k at the
+    released gamma and tau). Growth is only judged between two records past it: inside it every
+    setting overshoots and settles (hopper: 588 -> 623 -> 467 over 5k..20k), and a comparison
+    with a warm-up record failed all eight halfcheetah settings at the first check, on the
+    transient alone. The margin ``growth`` is above the noise of the statistic, the largest
+    value of one batch in the interval: hopper's records past the warm-up move by up to 7%
+    between neighbours while the loss falls. A max over a batch that stays above the bound while
+    it falls or holds is an overestimate being corrected, not divergence. Returns the reason, or
+    None while it holds."""
     for step, q in zip(steps, q_max_abs):
         if not math.isfinite(q):
             return f"max |Q| = {q} at step {step}"
@@ -76,9 +83,12 @@ def critic_diverged(steps: list[int], q_max_abs: list[float], critic_loss: list[
     if not critic_loss[-1] <= 10 * critic_loss[half]:
         return (f"critic loss grew {critic_loss[-1] / critic_loss[half]:.1f}x from step {steps[half]} "
                 f"to step {steps[-1]} ({critic_loss[half]:.3g} -> {critic_loss[-1]:.3g})")
-    if steps[-1] >= warmup and q_max_abs[-1] > 1.1 * expert_q and q_max_abs[-1] > q_max_abs[half]:
-        return (f"max |Q| = {q_max_abs[-1]:.1f} > {1.1 * expert_q:.0f} at step {steps[-1]} and rising "
-                f"(from {q_max_abs[half]:.1f} at step {steps[half]})")
+    if steps[-1] >= warmup and q_max_abs[-1] > 10 * expert_q:
+        return f"max |Q| = {q_max_abs[-1]:.1f} > {10 * expert_q:.0f} at step {steps[-1]}"
+    if (steps[half] >= warmup and q_max_abs[-1] > 1.1 * expert_q
+            and q_max_abs[-1] > growth * q_max_abs[half]):
+        return (f"max |Q| = {q_max_abs[-1]:.1f} > {1.1 * expert_q:.0f} at step {steps[-1]} and up "
+                f"{q_max_abs[-1] / q_max_abs[half]:.2f}x from {q_max_abs[half]:.1f} at step {steps[half]}")
     return None
 
 

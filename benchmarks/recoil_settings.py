@@ -46,12 +46,26 @@ def result_path(task: str, temperature: float, layernorm: bool) -> Path:
     return RESULTS / task / f"{setting_name(temperature, layernorm)}.json"
 
 
+def _warmup(cfg: ReCOIL.Config) -> int:
+    return round(1 / ((1 - cfg.gamma) * cfg.tau))
+
+
 def run_setting(task: str, temperature: float, layernorm: bool, steps: int, record_every: int,
-                precision: str, seed: int = 0) -> dict:
-    """Critic-only updates until the rule fails or ``steps``; resumable. Returns the result."""
+                precision: str, seed: int = 0, run: bool = True) -> dict:
+    """Critic-only updates until the rule fails or ``steps``; resumable. ``run=False`` only
+    judges the stored result. Returns the result."""
     name, path = setting_name(temperature, layernorm), result_path(task, temperature, layernorm)
+    checkpoint = RUNS / task / name / "checkpoint.pt"
     if path.exists():
-        return json.loads(path.read_text())
+        # A result is judged again by the rule as it is now: one that no longer fails and has
+        # updates left continues from its checkpoint (or starts over without one).
+        result = json.loads(path.read_text())
+        rec = result["records"]
+        reason = critic_diverged(rec["step"], rec["q_max_abs"], rec["critic_loss"], ReCOIL.Config.expert_q,
+                                 _warmup(ReCOIL.Config()))
+        finished = bool(rec["step"]) and rec["step"][-1] >= steps
+        if reason is not None or finished or not run:
+            return {**result, "passed": reason is None and finished, "reason": reason}
     dataset = load_dataset(f"{task}-random+expert")
     cfg = ReCOIL.Config(temperature=temperature, layernorm=layernorm)
     torch.manual_seed(seed)
@@ -61,7 +75,6 @@ def run_setting(task: str, temperature: float, layernorm: bool, steps: int, reco
     generator = torch.Generator().manual_seed(seed)
     records = {"step": [], "critic_loss": [], "q_max_abs": [], "value_loss": [], "v_mean": [], "q_expert_mean": []}
     step = 0
-    checkpoint = RUNS / task / name / "checkpoint.pt"
     if checkpoint.exists():
         state = torch.load(checkpoint, weights_only=True)
         agent.load_state_dict(state["algorithm"])
@@ -70,7 +83,7 @@ def run_setting(task: str, temperature: float, layernorm: bool, steps: int, reco
         step, records = state["step"], state["records"]
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
     autocast = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
-    warmup = round(1 / ((1 - cfg.gamma) * cfg.tau))
+    warmup = _warmup(cfg)
     reason = critic_diverged(records["step"], records["q_max_abs"], records["critic_loss"], cfg.expert_q, warmup)
     bar = tqdm(total=steps, initial=step, desc=f"{task} {name}", dynamic_ncols=True)
     while step < steps and reason is None:
@@ -111,10 +124,12 @@ def choose(task: str, steps: int, record_every: int, precision: str,
         for temperature in TEMPERATURES:
             if not run and not result_path(task, temperature, layernorm).exists():
                 return None, tried
-            result = run_setting(task, temperature, layernorm, steps, record_every, precision)
+            result = run_setting(task, temperature, layernorm, steps, record_every, precision, run=run)
             tried.append(result)
             if result["passed"]:
                 return result, tried
+            if result["reason"] is None:  # not finished yet (read-only pass)
+                return None, tried
     return None, tried
 
 
@@ -126,7 +141,7 @@ def plot(task: str, tried: list[dict]) -> None:
 
     fig, (ax_q, ax_loss) = plt.subplots(1, 2, figsize=(10, 3.2))
     for r in tried:
-        label = f"{setting_name(r['temperature'], r['layernorm'])}{'' if r['passed'] else ' (diverged)'}"
+        label = f"{setting_name(r['temperature'], r['layernorm'])}{' (diverged)' if r['reason'] else ''}"
         ax_q.plot(r["records"]["step"], r["records"]["q_max_abs"], marker=".", label=label)
         ax_loss.plot(r["records"]["step"], r["records"]["critic_loss"], marker=".", label=label)
     ax_q.axhline(1.1 * ReCOIL.Config.expert_q, color="k", ls="--", lw=0.8)
@@ -142,12 +157,19 @@ def plot(task: str, tried: list[dict]) -> None:
     plt.close(fig)
 
 
+def _outcome(result: dict) -> str:
+    if result["passed"]:
+        return "passed"
+    return result["reason"].replace("|", "&#124;") if result["reason"] else "holding (unfinished)"
+
+
 def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], command: str) -> None:
     lines = ["# recoil: per-task settings by the divergence rule (critic-only runs)", "",
              f"Command: `{command}`", "",
              "Rule (`agents.recoil.critic_diverged`, checked at every record): max |Q| of the target twin stays "
              "finite; the critic loss does not grow tenfold over the last half; after the warm-up of "
-             "1 / ((1 - gamma) tau) = 20k updates, max |Q| is not above 1.1 x 200 while rising over the last half. Settings tried in order (layernorm off "
+             "1 / ((1 - gamma) tau) = 20k updates, max |Q| stays under 10 x 200 and, once the half-way record is past the "
+             "warm-up too, is not above 1.1 x 200 while up over 1.25x on the half-way record. Settings tried in order (layernorm off "
              "first, temperatures 2.5, 5, 10, 20); each stops at the first record that fails. No policy is "
              "trained and no return is evaluated.", "",
              "| task | setting | outcome | critic updates | final critic loss | max max-abs-Q |", "|---|---|---|---|---|---|"]
@@ -155,7 +177,7 @@ def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], co
         for r in results:
             rec = r["records"]
             lines.append(f"| {task} | {setting_name(r['temperature'], r['layernorm'])} | "
-                         f"{'passed' if r['passed'] else r['reason'].replace('|', '&#124;')} | {rec['step'][-1] if rec['step'] else 0} | "
+                         f"{_outcome(r)} | {rec['step'][-1] if rec['step'] else 0} | "
                          f"{rec['critic_loss'][-1]:.3g} | {max(rec['q_max_abs']):.1f} |")
     lines += ["", "Chosen (`agents.recoil.TASK_SETTINGS`):", "", "```python"]
     lines += [f"{task!r}: {{'temperature': {r['temperature']}, 'layernorm': {r['layernorm']}}},"

@@ -69,7 +69,11 @@ def test_divergence_rule():
     assert critic_diverged(steps, [150, 180, 199, 210], [50, 40, 45, 60]) is None
     assert critic_diverged([5000, 10_000], [600, 700], [50, 40]) is None  # overshoot in the warm-up
     assert critic_diverged(steps, [600, 500, 450, 400], [50, 40, 45, 40]) is None  # above the bound, falling
-    assert "rising" in critic_diverged(steps, [150, 180, 199, 230], [50, 40, 45, 60])
+    assert "up 1.28x" in critic_diverged(steps, [150, 180, 199, 230], [50, 40, 45, 60])
+    assert critic_diverged(steps, [300, 360, 380, 400], [50, 40, 45, 40]) is None  # within the noise margin
+    # growth against a record inside the warm-up is the transient, not divergence
+    assert critic_diverged([5000, 10_000, 15_000, 20_000], [250, 250, 260, 320], [900, 50, 40, 40]) is None
+    assert "> 2000" in critic_diverged([10_000, 20_000, 30_000], [300, 400, 2500], [50, 40, 45])
     assert "max |Q|" in critic_diverged(steps, [150, math.nan, 190, 190], [50, 40, 45, 60])
     assert "max |Q|" in critic_diverged(steps, [math.inf, 180, 190, 190], [50, 40, 45, 60])
     assert "grew" in critic_diverged(steps, [150, 180, 199, 210], [50, 40, 45, 450])  # 10x over 20k..40k
