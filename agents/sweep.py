@@ -302,6 +302,10 @@ def run_sweep(runs: list[Run], *, address: str | None = None, max_retries: int =
     if not todo:
         return [], []
     if not ray.is_initialized():
+        if address is None:
+            # Ray runs its workers at nice 15, so any other process here (tests, a build) would
+            # take the cores from the runs; a `ray start` node takes the variable from its shell.
+            os.environ.setdefault("RAY_worker_niceness", "0")
         context = ray.init(address=address)
         if getattr(context, "dashboard_url", None):  # only with ray[default] installed
             print(f"Ray dashboard: http://{context.dashboard_url}")
