@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from imitate_data.collect import Episode
+from imitate_data.hdf5_direct import EpisodeReader, Unsupported
 
 CACHE_DIR = "transitions"
 CACHE_FORMAT = 2
@@ -238,7 +239,7 @@ def episode_digest(observations, actions, rewards, terminations, truncations) ->
                          (terminations, np.bool_), (truncations, np.bool_)):
         array = np.ascontiguousarray(array, dtype=dtype)
         digest.update(str(array.shape).encode())
-        digest.update(array.tobytes())
+        digest.update(memoryview(array))  # no copy
     return digest.hexdigest()
 
 
@@ -420,30 +421,71 @@ def own_episodes_problem(dataset_id: str) -> str | None:
 
 class EpisodeGroups:
     """``groups[i]``: the dataset's episode ``i`` (an HDF5 group); ``len(groups)``: how many
-    the file holds. External links resolve through files opened once each (HDF5 would
-    otherwise open and close the target file at every link)."""
+    the file holds; ``groups.read(i)``: its arrays and string attributes, read in bulk where the
+    file's layout allows (``hdf5_direct``), else through h5py. External links resolve through
+    files opened once each (HDF5 would otherwise open and close the target file at every link)."""
 
     def __init__(self, f: h5py.File, folder: Path, dataset_id: str, stack: contextlib.ExitStack):
         self._f, self._folder, self._dataset_id, self._stack = f, folder, dataset_id, stack
         self._targets: dict[str, h5py.File] = {}
+        self._links: dict[bytes, tuple[bytes, bytes] | None] | None = None  # name -> external (file, path)
+        self._readers: dict[int, EpisodeReader | None] = {}  # id of an open file -> its reader
 
     def __len__(self) -> int:
         return len(self._f)
 
-    def __getitem__(self, i: int) -> h5py.Group:
-        link = self._f.get(f"episode_{i}", getlink=True)
-        if not isinstance(link, h5py.ExternalLink):
-            return self._f[f"episode_{i}"]
-        if link.filename not in self._targets:
-            path = Path(os.path.normpath(self._folder / link.filename))
+    def _target(self, i: int) -> tuple[h5py.File, str]:
+        """The open file that holds episode ``i`` and the group's path in it."""
+        if self._links is None:  # every link at once: one C loop, instead of a lookup per episode
+            links: dict[bytes, tuple[bytes, bytes] | None] = {}
+            proxy = self._f.id.links
+            proxy.iterate(lambda name, info: links.__setitem__(
+                name, proxy.get_val(name) if info.type == h5py.h5l.TYPE_EXTERNAL else None), info=True)
+            self._links = links
+        name = f"episode_{i}"
+        if name.encode() not in self._links:
+            raise KeyError(f"{self._dataset_id} has no {name}")
+        link = self._links[name.encode()]
+        if link is None:
+            return self._f, f"/{name}"
+        filename = link[0].decode()
+        if filename not in self._targets:
+            path = Path(os.path.normpath(self._folder / filename))
             if not path.is_relative_to(minari_root()):
                 raise DatasetError(f"{self._dataset_id} episode {i} links to {path}, outside the Minari root "
                                    f"{minari_root()}: the file is corrupt or was not written by imitate-data.")
             try:
-                self._targets[link.filename] = self._stack.enter_context(h5py.File(path, "r"))
+                self._targets[filename] = self._stack.enter_context(h5py.File(path, "r"))
             except (OSError, ValueError) as e:
                 raise DatasetError(f"{self._dataset_id} links to {path}, which cannot be read ({e}).") from None
-        return self._targets[link.filename][link.path]
+        return self._targets[filename], link[1].decode()
+
+    def __getitem__(self, i: int) -> h5py.Group:
+        f, path = self._target(i)
+        return f[path]
+
+    def read(self, i: int, direct: bool = True) -> tuple[dict[str, np.ndarray], dict[str, str | None]]:
+        """Episode ``i``'s ``EPISODE_KEYS`` arrays and its ``source`` and ``sha256`` attributes. ``direct``:
+        from a memory map (views valid while the ``with`` block of ``episode_groups`` lasts; unchecked, as
+        everything read: check the digest); else, or where the layout is not one ``hdf5_direct`` knows,
+        through h5py."""
+        f, path = self._target(i)
+        if direct and path.count("/") == 1:
+            if id(f) not in self._readers:
+                try:
+                    reader = EpisodeReader(Path(f.filename), f, ("source", "sha256"))
+                    self._stack.callback(reader.close)
+                except (OSError, ValueError):
+                    reader = None
+                self._readers[id(f)] = reader
+            if (reader := self._readers[id(f)]) is not None:
+                try:
+                    arrays, attrs = reader.episode(path[1:], EPISODE_KEYS)
+                    return arrays, {key: attrs.get(key) for key in ("source", "sha256")}
+                except Unsupported:
+                    pass
+        group = f[path]
+        return read_episode(group), {key: group.attrs.get(key) for key in ("source", "sha256")}
 
 
 @contextlib.contextmanager
@@ -454,14 +496,20 @@ def episode_groups(dataset_id: str) -> Iterator[EpisodeGroups]:
 
 
 def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
-    """Episodes -> flat transition arrays (the only per-episode pass over the HDF5 data)."""
+    """Episodes -> flat transition arrays (the only per-episode pass over the HDF5 data).
+
+    Each episode is read from a memory map of its file (``EpisodeGroups.read``) and checked as it
+    is copied: its shapes, its sha256 against its attribute (an episode that disagrees is read
+    again through h5py before it is called damaged) and, at the end, all digests against the
+    dataset's ``content_sha256`` and the floats for NaN and inf."""
     from tqdm import tqdm
 
     metadata = read_metadata(dataset_id)
     n, n_episodes = metadata["total_steps"], metadata["total_episodes"]
     with episode_groups(dataset_id) as groups:
-        first = groups[0]
+        first, _ = groups.read(0)
         obs_dim, act_dim = first["observations"].shape[1], first["actions"].shape[1]
+        del first
         out = {
             "observations": np.empty((n, obs_dim), np.float32),
             "next_observations": np.empty((n, obs_dim), np.float32),
@@ -474,27 +522,37 @@ def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
             "initial_observations": np.empty((n_episodes, obs_dim), np.float32),
         }
         t = 0
-        digests, damaged = [], None  # the Minari files are checked as they are read (a few % of the pass)
+        digests, damaged = [], None
         for i in tqdm(range(n_episodes), desc=f"flatten {dataset_id}", disable=not progress,
                       leave=False, dynamic_ncols=True):
-            episode_group = groups[i]
-            episode = read_episode(episode_group)
-            digests.append(episode_digest(*(episode[key] for key in EPISODE_KEYS)))
-            if damaged is None and digests[-1] != episode_group.attrs.get("sha256"):
+            episode, attrs = groups.read(i)
+            digest = episode_digest(*(episode[key] for key in EPISODE_KEYS))
+            if digest != attrs["sha256"]:
+                episode, attrs = groups.read(i, direct=False)
+                digest = episode_digest(*(episode[key] for key in EPISODE_KEYS))
+            digests.append(digest)
+            if damaged is None and digest != attrs["sha256"]:
                 damaged = i
+            obs = episode["observations"]
             steps = len(episode["rewards"])
             if t + steps > n:
                 raise DatasetError(f"{dataset_id}: episodes hold more steps than total_steps={n}.")
-            out["observations"][t:t + steps] = episode["observations"][:-1]
-            out["next_observations"][t:t + steps] = episode["observations"][1:]
+            shapes = tuple(episode[key].shape for key in EPISODE_KEYS)
+            expected = ((steps + 1, obs_dim), (steps, act_dim), (steps,), (steps,), (steps,))
+            if shapes != expected:
+                raise DatasetError(f"{dataset_id} episode {i}: arrays of shapes {shapes}, expected {expected} "
+                                   f"({', '.join(EPISODE_KEYS)}): the Minari data is damaged. {_verify_hint(metadata)}")
+            out["observations"][t:t + steps] = obs[:-1]
+            out["next_observations"][t:t + steps] = obs[1:]
             out["actions"][t:t + steps] = episode["actions"]
             out["rewards"][t:t + steps] = episode["rewards"]
             out["terminals"][t:t + steps] = episode["terminations"]
             out["timeouts"][t:t + steps] = episode["truncations"]
-            out["is_expert"][t:t + steps] = episode_group.attrs.get("source") == "expert"
+            out["is_expert"][t:t + steps] = attrs["source"] == "expert"
             out["episode_starts"][i] = t
-            out["initial_observations"][i] = episode["observations"][0]
+            out["initial_observations"][i] = obs[0]
             t += steps
+            del episode, obs  # views of the memory maps, which close with the files
     if t != n:
         raise DatasetError(f"{dataset_id}: episodes hold {t} steps but total_steps is {n}.")
     for key in ("observations", "next_observations", "actions", "rewards"):
@@ -504,10 +562,13 @@ def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
     if damaged is not None or content_digest(digests) != metadata["content_sha256"]:
         where = f"episode {damaged} does not match its sha256" if damaged is not None else \
             "its episodes do not match its content_sha256"
-        raise DatasetError(f"{dataset_id}: {where}: the Minari data is damaged. `imitate-data verify "
-                           f"{metadata.get('imitate_data', {}).get('composition', 'NAME')}` names what and how to "
-                           "repair it.")
+        raise DatasetError(f"{dataset_id}: {where}: the Minari data is damaged. {_verify_hint(metadata)}")
     return out
+
+
+def _verify_hint(metadata: dict) -> str:
+    return (f"`imitate-data verify {metadata.get('imitate_data', {}).get('composition', 'NAME')}` names what and "
+            "how to repair it.")
 
 
 def sha256_file(path: Path) -> str:
