@@ -60,7 +60,7 @@ def cmd_list(args) -> int:
 def cmd_build(args) -> int:
     for name in args.names:
         if args.source == "zoo":
-            build_dataset(name, args.sizes, force=args.force, progress=not args.quiet)
+            build_dataset(name, args.sizes, force=args.force, progress=not args.quiet, jobs=args.jobs)
         else:
             _load(args, name)  # imports what is missing or changed
         print(f"{importers.composition(name, args.source)[0].name}: ready")
@@ -144,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("build", help="record and compose datasets from the policy zoo")
     p.add_argument("names", nargs="+")
     p.add_argument("--force", action="store_true", help="re-record the sources too")
+    p.add_argument("--jobs", type=int, default=1, help="processes that record (default 1; the bytes are the same "
+                   "whatever the number; 2 on two free cores about halves the recording time)")
     p.set_defaults(func=cmd_build)
     p = sub.add_parser("info", help="sizes, reference scores, checksum, disk use")
     p.add_argument("name")

@@ -2,15 +2,26 @@
 
 Episode ``k`` of a dataset depends only on ``(base_seed, k)``: the environment is reset with
 ``episode_seed(base_seed, k)`` and the policy draws its noise from a generator seeded with the
-same pair. A seed therefore fixes every byte of a dataset, whatever else ran before.
+same pair. A seed therefore fixes every byte of a dataset, whatever else ran before, and how
+many processes recorded it (``WorkerPool``: consecutive episodes are rolled out in chunks by
+several processes and merged in order).
 """
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import ctypes.util
+import math
+import multiprocessing
+import signal
 import zlib
+from collections import deque
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import gymnasium as gym
+from gymnasium.envs.registration import EnvSpec
 import numpy as np
 from tqdm import tqdm
 
@@ -85,32 +96,133 @@ def rollout(env: gym.Env, policy: Policy, seed: int, rng: np.random.Generator,
 
 def collect(env: gym.Env, policy: Policy, base: int, *, steps: int | None = None,
             episodes: int | None = None, min_steps: int = 0, progress: bool = True,
-            desc: str = "collect") -> list[Episode]:
+            desc: str = "collect", pool: WorkerPool | None = None) -> list[Episode]:
     """Roll out until ``steps`` transitions (the last episode cut to fit), or until
-    ``episodes`` whole episodes holding at least ``min_steps`` transitions."""
+    ``episodes`` whole episodes holding at least ``min_steps`` transitions.
+
+    ``pool`` (a ``WorkerPool``): roll the episodes out in its processes, in chunks of
+    consecutive episode indices merged in order; the result is the same, byte for byte (episode
+    ``k`` depends only on ``(base, k)``; the cut last episode is the prefix a cut rollout
+    gives, see ``_cut``)."""
     if (steps is None) == (episodes is None):
         raise ValueError("collect() takes exactly one of steps= or episodes=")
     out: list[Episode] = []
     total = 0
     bar = tqdm(total=steps if steps is not None else episodes, desc=desc, disable=not progress,
                unit="step" if steps is not None else "episode", dynamic_ncols=True, leave=False)
-    k = 0
+
+    def more() -> bool:
+        return (total < steps) if steps is not None else (len(out) < episodes or total < min_steps)
+
+    chunks = None if pool is None else _rollouts(
+        env, policy, base, pool, lambda: _episodes_needed(steps, episodes, min_steps, out, total))
     scratch = _Scratch(env)
-    while (total < steps) if steps is not None else (len(out) < episodes or total < min_steps):
-        seed = episode_seed(base, k)
-        rng = np.random.default_rng([base, k])
-        episode = rollout(env, policy, seed, rng, None if steps is None else steps - total, scratch)
+    k = 0
+    while more():
+        if chunks is None:
+            rng = np.random.default_rng([base, k])
+            episode = rollout(env, policy, episode_seed(base, k), rng, None if steps is None else steps - total, scratch)
+        else:
+            episode = next(chunks)
+            if steps is not None and len(episode) > steps - total:
+                episode = _cut(episode, steps - total)
         out.append(episode)
         total += len(episode)
         bar.update(len(episode) if steps is not None else 1)
         k += 1
+    if chunks is not None:
+        chunks.close()
     bar.close()
     return out
 
 
+def _episodes_needed(steps: int | None, episodes: int | None, min_steps: int, out: list[Episode],
+                     total: int) -> int:
+    """How many more episodes ``collect`` is expected to need (at least 1), by the mean length so far."""
+    mean = total / len(out) if out else MAX_EPISODE_STEPS_GUESS
+    if steps is not None:
+        return max(1, math.ceil((steps - total) / mean))
+    return max(1, episodes - len(out), math.ceil((min_steps - total) / mean))
+
+
+MAX_EPISODE_STEPS_GUESS = 100  # mean episode length assumed before the first chunk comes back
+CHUNK_STEPS = 5000  # about this many steps per chunk sent to a worker
+_WORKER_ENVS: list[tuple[EnvSpec, gym.Env]] = []  # a worker's environments, made once per spec
+
+
+def _cut(episode: Episode, steps: int) -> Episode:
+    """The first ``steps`` transitions of ``episode``, as ``rollout(max_steps=steps)`` returns them:
+    the episode did not end there, so no termination, and a truncation at the cut."""
+    truncations = np.zeros(steps, bool)
+    truncations[-1] = True
+    return Episode(episode.observations[: steps + 1].copy(), episode.actions[:steps].copy(),
+                   episode.rewards[:steps].copy(), np.zeros(steps, bool), truncations, episode.seed)
+
+
+def _rollout_chunk(spec: EnvSpec, policy: Policy, base: int, first: int, count: int) -> list[Episode]:
+    """Episodes ``first .. first + count - 1`` of the stream ``base``, whole (run in a worker)."""
+    env = next((made for known, made in _WORKER_ENVS if known == spec), None)
+    if env is None:
+        env = gym.make(spec)
+        _WORKER_ENVS.append((spec, env))
+    scratch = _Scratch(env)
+    return [rollout(env, policy, episode_seed(base, k), np.random.default_rng([base, k]), None, scratch)
+            for k in range(first, first + count)]
+
+
+def _rollouts(env: gym.Env, policy: Policy, base: int, pool: WorkerPool,
+              needed: Callable[[], int]) -> Iterator[Episode]:
+    """Episodes 0, 1, 2, ... of the stream ``base`` from ``pool``'s workers, in order. Chunks are
+    sized so that the work in flight covers what ``needed()`` (episodes) says is still missing,
+    and at most two per worker are in flight; those left when the caller stops are cancelled."""
+    jobs = pool.jobs
+    pending: deque[tuple[Future, int]] = deque()
+    first = 0
+    mean = MAX_EPISODE_STEPS_GUESS
+    try:
+        while True:
+            in_flight = sum(count for _, count in pending)
+            while len(pending) < 2 * jobs and (not pending or in_flight < needed()):
+                count = max(1, min(math.ceil((needed() - in_flight) / jobs), CHUNK_STEPS // max(1, int(mean))))
+                pending.append((pool.submit(_rollout_chunk, env.spec, policy, base, first, count), count))
+                first += count
+                in_flight += count
+            future, _ = pending.popleft()
+            chunk = future.result()
+            mean = sum(map(len, chunk)) / len(chunk)
+            yield from chunk
+    finally:
+        for future, _ in pending:
+            future.cancel()
+
+
+def _die_with_parent() -> None:
+    """Worker initializer: on Linux, end the worker when the process that made the pool dies
+    (a killed build would otherwise leave its workers waiting for work forever)."""
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+class WorkerPool(ProcessPoolExecutor):
+    """``jobs`` processes for ``collect(pool=...)``: fresh interpreters (``spawn``), which inherit
+    nothing but the arguments of each chunk. Use it as a context manager, across collections."""
+
+    def __init__(self, jobs: int):
+        self.check_jobs(jobs)
+        super().__init__(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_die_with_parent)
+        self.jobs = jobs
+
+    @staticmethod
+    def check_jobs(jobs: object) -> None:
+        if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
+            raise ValueError(f"jobs must be a whole number of processes, at least 1, not {jobs!r} "
+                             "(e.g. --jobs 2 on a machine with two free cores).")
+
+
 def mean_return(env: gym.Env, policy: Policy, base: int, episodes: int, progress: bool = True,
-                desc: str = "evaluate") -> float:
+                desc: str = "evaluate", pool: WorkerPool | None = None) -> float:
     """Mean undiscounted return over ``episodes`` seeded episodes (for the reference scores)."""
     returns = [e.episode_return for e in collect(env, policy, base, episodes=episodes,
-                                                  progress=progress, desc=desc)]
+                                                  progress=progress, desc=desc, pool=pool)]
     return float(np.mean(returns))

@@ -8,6 +8,7 @@ any two sources, which is how imported data (``importers``) is composed too.
 """
 from __future__ import annotations
 
+import contextlib
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -17,7 +18,7 @@ import gymnasium as gym
 from gymnasium.envs.registration import EnvSpec
 
 from imitate_data import policies, storage
-from imitate_data.collect import Episode, base_seed, collect, mean_return
+from imitate_data.collect import Episode, WorkerPool, base_seed, collect, mean_return
 from imitate_data.registry import (D4RL_REF_SCORES, MAX_EPISODE_STEPS, Composition, DatasetSizes, env_id,
                                    parse_name, source_id)
 from imitate_data.storage import DatasetError, EpisodeLink
@@ -177,8 +178,10 @@ def splits_status(rec: SplitRecipe, check_sources: bool = True) -> list[str]:
 
 
 def build(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = True,
-          force: bool = False) -> Composition:
-    """Build what ``name`` needs that is missing or stale; ``force`` re-records its sources."""
+          force: bool = False, jobs: int = 1) -> Composition:
+    """Build what ``name`` needs that is missing or stale; ``force`` re-records its sources.
+    ``jobs`` > 1: record in that many processes (the same bytes; see ``collect.collect``)."""
+    WorkerPool.check_jobs(jobs)
     comp = parse_name(name)
     folder = task_folder(comp.task, sizes)
     with storage.file_lock(folder / ".lock"):
@@ -191,13 +194,18 @@ def build(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = T
         if status(comp, sizes):  # something to write: is there room for it? (before hours of recording)
             storage.check_folder(folder, "the Minari root folder", bytes_needed(comp, sizes),
                                  f"Point {storage.ROOT_ENV} at a folder with more room (now {storage.minari_root()}).")
+        missing = []
         for level in (comp.offline_level, "expert"):
             problem = _source_is_current(comp.task, level, sizes)
             if problem is None:
                 continue
             if storage.exists(source_id(comp.task, level, sizes)):
                 raise DatasetError(f"{problem}. Re-record it with {rebuild_hint(comp.name, sizes)}.")
-            _record_source(comp.task, level, sizes, zoo, progress)
+            missing.append(level)
+        if missing:
+            with WorkerPool(jobs) if jobs > 1 else contextlib.nullcontext() as pool:
+                for level in missing:
+                    _record_source(comp.task, level, sizes, zoo, progress, pool)
         _compose(comp, sizes, progress)
     return comp
 
@@ -218,7 +226,7 @@ def bytes_needed(comp: Composition, sizes: DatasetSizes) -> int:
 
 
 def reference_scores(task: str, sizes: DatasetSizes, expert: policies.Policy,
-                     progress: bool) -> tuple[float, float]:
+                     progress: bool, pool: WorkerPool | None = None) -> tuple[float, float]:
     """(ref_min_score, ref_max_score): mean returns of the random and of the expert policy
     (sampled actions, as it recorded the data) over ``sizes.reference_episodes`` seeded
     episodes. Measured once per task and zoo, then read back from the sources' metadata."""
@@ -229,9 +237,9 @@ def reference_scores(task: str, sizes: DatasetSizes, expert: policies.Policy,
     env = gym.make(env_id(task))
     random_policy = policies.load_policy(task, "random", env.action_space)
     low = mean_return(env, random_policy, base_seed(task, "reference", "random", sizes.seed),
-                      sizes.reference_episodes, progress, desc=f"{task} ref_min_score (random)")
+                      sizes.reference_episodes, progress, desc=f"{task} ref_min_score (random)", pool=pool)
     high = mean_return(env, expert, base_seed(task, "reference", "expert", sizes.seed),
-                       sizes.reference_episodes, progress, desc=f"{task} ref_max_score (expert)")
+                       sizes.reference_episodes, progress, desc=f"{task} ref_max_score (expert)", pool=pool)
     return storage.reference_scores({"ref_min_score": low, "ref_max_score": high}, f"{task} reference scores",
                                     fix=f"The expert policy of the zoo ({policies.zoo_dir()}) scores no better than "
                                         "uniform random actions: it cannot define normalised scores.")
@@ -252,18 +260,18 @@ def _provenance(task: str, sizes: DatasetSizes, **extra) -> dict:
 
 
 def _record_source(task: str, level: str, sizes: DatasetSizes, zoo: dict[str, policies.Policy],
-                   progress: bool) -> None:
+                   progress: bool, pool: WorkerPool | None) -> None:
     env = gym.make(env_id(task))
-    ref = reference_scores(task, sizes, zoo["expert"], progress)
+    ref = reference_scores(task, sizes, zoo["expert"], progress, pool)
     policy = policies.load_policy(task, "random", env.action_space) if level == "random" else zoo[level]
     seed = base_seed(task, level, sizes.seed)
     sid = source_id(task, level, sizes)
     if level == "expert":
         episodes = collect(env, policy, seed, episodes=sizes.expert_source_trajectories(task),
-                           min_steps=sizes.expert_split_steps, progress=progress, desc=f"record {sid}")
+                           min_steps=sizes.expert_split_steps, progress=progress, desc=f"record {sid}", pool=pool)
     else:
         episodes = collect(env, policy, seed, steps=sizes.offline_steps, progress=progress,
-                           desc=f"record {sid}")
+                           desc=f"record {sid}", pool=pool)
     metadata = {
         **_common_metadata(task, sizes, ref),
         "algorithm_name": LEVEL_ALGORITHMS[level],

@@ -109,10 +109,11 @@ def check_arguments(name: object, sizes: object, source: object = "zoo", files: 
 
 
 def build_dataset(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = True,
-                  force: bool = False) -> None:
-    """Record and compose ``name`` (and its sources) unless already built and current."""
+                  force: bool = False, jobs: int = 1) -> None:
+    """Record and compose ``name`` (and its sources) unless already built and current; ``jobs``
+    processes record (the same bytes whatever their number)."""
     check_arguments(name, sizes)
-    compose.build(name, sizes, progress=progress, force=force)
+    compose.build(name, sizes, progress=progress, force=force, jobs=jobs)
 
 
 def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes: DatasetSizes = DatasetSizes(),

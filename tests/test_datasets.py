@@ -6,6 +6,7 @@ import multiprocessing as mp
 import os
 import shutil
 import warnings
+from pathlib import Path
 
 import h5py
 import minari
@@ -185,6 +186,79 @@ def test_same_seed_same_bytes(small_dataset, fresh_root):
     other_seed = load_dataset("hopper-random+expert", sizes=DatasetSizes(**{**SMALL.__dict__, "seed": 1}),
                               progress=False)
     assert other_seed.metadata["content_sha256"] != small_dataset.metadata["content_sha256"]
+
+
+def _files(root) -> dict[str, bytes]:
+    """Every file of the datasets under ``root`` (the verified stamps hold inode numbers: left out)."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name not in (".lock", storage.STAMP_FILE)}
+
+
+def test_a_build_in_two_processes_gives_the_same_bytes(small_dataset, fresh_root, isolated):
+    from imitate_data import build_dataset
+
+    build_dataset("hopper-random+expert", sizes=SMALL, progress=False, jobs=2)
+    one_process = _files(Path(isolated["MINARI_DATASETS_PATH"]) / SMALL.namespace / "hopper")
+    two = _files(fresh_root / SMALL.namespace / "hopper")
+    for name in two:  # the session root holds more compositions; these are the ones built here
+        assert two[name] == one_process[name], name
+    assert any(name.endswith("main_data.hdf5") for name in two) and any(name.endswith(".npy") for name in two)
+
+
+def test_collect_in_a_pool_matches_one_process():
+    import gymnasium as gym
+
+    from imitate_data import policies
+    from imitate_data.collect import WorkerPool, collect
+
+    env = gym.make("Hopper-v5")
+    policy = policies.load_policy("hopper", "random", env.action_space)
+    with WorkerPool(2) as pool:
+        for kwargs in (dict(steps=1), dict(steps=137), dict(steps=2000), dict(episodes=3, min_steps=200)):
+            alone = collect(env, policy, 7, progress=False, **kwargs)
+            pooled = collect(env, policy, 7, progress=False, pool=pool, **kwargs)
+            assert len(alone) == len(pooled), kwargs
+            for a, b in zip(alone, pooled):
+                for key in ("observations", "actions", "rewards", "terminations", "truncations", "seed"):
+                    np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=str(kwargs))
+    with pytest.raises(ValueError, match="jobs must be a whole number"):
+        WorkerPool(0)
+
+
+def _flatten_through_h5py(sid: str, monkeypatch) -> dict[str, np.ndarray]:
+    from imitate_data import hdf5_direct
+
+    def unsupported(*args, **kwargs):
+        raise hdf5_direct.Unsupported("test")
+
+    with monkeypatch.context() as m:
+        m.setattr(hdf5_direct.EpisodeReader, "episode", unsupported)
+        return storage.flatten(sid)
+
+
+def _assert_same_arrays(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
+        assert a[key].tobytes() == b[key].tobytes(), key
+
+
+def test_the_direct_reader_gives_what_h5py_gives(small_dataset, monkeypatch):
+    for sid in small_dataset.minari_ids.values():
+        _assert_same_arrays(storage.flatten(sid), _flatten_through_h5py(sid, monkeypatch))
+
+
+def test_a_layout_the_direct_reader_does_not_know_is_read_through_h5py(private_copy, monkeypatch):
+    sid = parse_name("hopper-random+expert").split_id("expert", SMALL)
+    before = storage.flatten(sid)
+    with h5py.File(storage.dataset_path(sid) / "data" / "main_data.hdf5", "r+") as f:
+        for i in range(len(f)):
+            group = f[f"episode_{i}"]
+            for key in ("observations", "rewards"):  # chunked and compressed: no contiguous bytes to map
+                data = group[key][()]
+                del group[key]
+                group.create_dataset(key, data=data, chunks=True, compression="gzip")
+    _assert_same_arrays(storage.flatten(sid), before)
 
 
 def test_small_build_never_loads_under_canonical_name(small_dataset):
