@@ -3,9 +3,23 @@
 (b) ``minari.DataCollector`` (needs jax: ``pip install "minari[create]"``).
 
     taskset -c 0 python benchmarks/bench_collect.py --task hopper --steps 30000 [--policy expert]
+    taskset -c 0,1 python benchmarks/bench_collect.py --task hopper --steps 50000 --jobs 2
 
 Each loop runs ``--rounds`` times, interleaved, and the median is reported. Writing the
 Minari files is timed separately (``write``), for the builder and for DataCollector.
+
+``--jobs N`` (N > 1) also times the builder with ``collect(pool=WorkerPool(N))``, as
+``imitate-data build --jobs N`` records: the pool is started (and each worker has made its
+environment) before the timing, as a build starts it once for all its sources. Its ratio is to
+the one-core plain loop; give the process N cores (``taskset -c 0,1``).
+
+What dominated a build on two cores: the whole recording ran in one process, so the second core
+idled; the step loop itself was already at the plain loop's speed (0.97x). What removed it:
+episode ``k`` depends only on ``(seed, k)``, so chunks of consecutive episodes go to the workers
+(about ``collect.CHUNK_STEPS`` steps each, at most two per worker in flight) and the parent merges
+them in order, cutting the last episode as a one-process rollout would: the same bytes
+(tests/test_datasets.py). What is left: pickling the episodes back (about 60 bytes a step), the
+parent's merge, and the chunks still running when enough steps are in (cancelled, discarded).
 """
 from __future__ import annotations
 
@@ -19,7 +33,7 @@ import gymnasium as gym
 import numpy as np
 
 from imitate_data import policies, storage
-from imitate_data.collect import collect
+from imitate_data.collect import WorkerPool, collect
 from imitate_data.registry import env_id
 
 
@@ -47,6 +61,13 @@ def builder(task: str, policy, steps: int) -> tuple[float, float]:
         return collect_s, time.perf_counter() - start
 
 
+def pooled(task: str, policy, steps: int, pool: WorkerPool) -> float:
+    env = gym.make(env_id(task))
+    start = time.perf_counter()
+    collect(env, policy, 0, steps=steps, progress=False, pool=pool)
+    return time.perf_counter() - start
+
+
 def data_collector(task: str, policy, steps: int) -> tuple[float, float] | None:
     try:
         import jax  # noqa: F401  (DataCollector's EpisodeBuffer needs it)
@@ -70,12 +91,18 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=30_000)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--policy", default="random", choices=["random", "medium", "expert"])
+    parser.add_argument("--jobs", type=int, default=1, help="also time the builder in this many processes")
     args = parser.parse_args()
     env = gym.make(env_id(args.task))
     policy = policies.load_policy(args.task, args.policy, env.action_space)
-    times: dict[str, list[float]] = {"plain": [], "builder": [], "builder_write": [],
+    times: dict[str, list[float]] = {"plain": [], "builder": [], "builder_write": [], "pooled": [],
                                      "collector": [], "collector_write": []}
+    pool = WorkerPool(args.jobs) if args.jobs > 1 else None
+    if pool is not None:  # started, each worker's environment made: not timed
+        collect(env, policy, 1, steps=args.jobs * 2 * 1000, progress=False, pool=pool)
     for _ in range(args.rounds):
+        if pool is not None:
+            times["pooled"].append(pooled(args.task, policy, args.steps, pool))
         times["plain"].append(step_loop(gym.make(env_id(args.task)), policy, args.steps))
         collect_s, write_s = builder(args.task, policy, args.steps)
         times["builder"].append(collect_s)
@@ -89,11 +116,16 @@ def main() -> None:
     print(f"  plain gymnasium loop   {rate['plain']:9.0f}")
     print(f"  imitate-data builder   {rate['builder']:9.0f}   ratio to plain {rate['builder'] / rate['plain']:.2f}x"
           f"   (+ Minari write {rate['builder_write']:.0f} steps/s)")
+    if "pooled" in rate:
+        print(f"  builder, {args.jobs} processes   {rate['pooled']:9.0f}   ratio to plain {rate['pooled'] / rate['plain']:.2f}x"
+              f"   (ratio to the one-process builder {rate['pooled'] / rate['builder']:.2f}x)")
     if "collector" in rate:
         print(f"  minari.DataCollector   {rate['collector']:9.0f}   ratio to plain {rate['collector'] / rate['plain']:.2f}x"
               f"   (+ create_dataset {rate['collector_write']:.0f} steps/s)")
     else:
         print("  minari.DataCollector   skipped: jax is not installed (pip install 'minari[create]')")
+    if pool is not None:
+        pool.shutdown()
 
 
 if __name__ == "__main__":

@@ -7,6 +7,22 @@ cost of a 256-transition batch; measured side by side in one run.
 batch; "minari" is ``minari.load_dataset`` on the same offline split plus ``iterate_episodes``
 into the same flat arrays (what users otherwise write by hand).
 
+"first load" copies the composition's sources and splits without their transition caches into a
+scratch root (``--scratch``, default a temporary folder; the copy is not timed) and times
+``load_dataset`` there: it flattens both splits (``storage.flatten``, every episode checked by its
+sha256) and writes their caches. The flatten alone is also printed in CPU seconds, which the
+other jobs of a shared machine inflate less than wall time.
+
+What dominated the first load (profile of 45,075 episodes, hopper-random+expert, 53 s before):
+opening HDF5 objects, about 225k datasets and 45k groups. libhdf5 takes 20-50 us per dataset open
+(the same through ctypes as through h5py's low-level API), so no reader that opens each dataset
+gets under 5-10 s; h5py's high-level objects doubled that. What removed it:
+``imitate_data.hdf5_direct`` walks the files' own structures (version-1 object headers,
+symbol-table groups, contiguous storage) on a memory map and views the arrays in place; a
+dataset whose header equals the first episode's outside its dimensions and address is read
+from a template. What is left: Python per episode (header walk, sha256, nine slice copies)
+and listing the split's 45k external links through h5py (about 15 us each).
+
 The cache is checked on load: its files' sha256 the first time (and after any change to
 them), then only their (inode, size, mtime, ctime) against the stamp that check left. "first
 load after a change" removes the stamps before each call, so it measures the full check.
@@ -15,13 +31,15 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import tempfile
 import time
+from pathlib import Path
 
 import minari
 import numpy as np
 import torch
 
-from imitate_data import DatasetSizes, load_dataset
+from imitate_data import DatasetSizes, compose, load_dataset
 
 
 def ours(name, sizes) -> float:
@@ -60,6 +78,29 @@ def with_minari(dataset_id: str) -> float:
     return time.perf_counter() - start
 
 
+def first_load(name: str, sizes, dataset_ids: list[str], scratch: Path) -> tuple[float, float]:
+    """(seconds of ``load_dataset`` in a copy of the datasets without caches, CPU seconds of
+    flattening the offline split there)."""
+    import shutil
+
+    from imitate_data import storage
+
+    root = scratch / "minari"
+    shutil.rmtree(root, ignore_errors=True)
+    for sid in dataset_ids:
+        shutil.copytree(storage.dataset_path(sid), root / sid, ignore=shutil.ignore_patterns(storage.CACHE_DIR))
+    with storage.minari_env(root):
+        start = time.perf_counter()
+        ds = load_dataset(name, build=True, sizes=sizes, progress=False)
+        ds.offline.sample(256, np.random.default_rng(0))
+        wall = time.perf_counter() - start
+        cpu = time.process_time()
+        storage.flatten(ds.minari_ids["offline"])
+        cpu = time.process_time() - cpu
+    shutil.rmtree(root)
+    return wall, cpu
+
+
 def per_call_us(fn, calls: int) -> float:
     fn()
     start = time.perf_counter()
@@ -73,6 +114,8 @@ def main() -> None:
     parser.add_argument("--name", default="hopper-random+expert")
     parser.add_argument("--sizes", default=None)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--scratch", type=Path, default=None, help="a folder for the first-load copies "
+                        "(default: a temporary folder)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     sizes = DatasetSizes.parse(args.sizes)
@@ -85,6 +128,12 @@ def main() -> None:
     cache_mb = sum(p.stat().st_size for sid in ds.minari_ids.values()
                    for p in (storage.dataset_path(sid) / storage.CACHE_DIR).glob("*.npy")) / 1e6
     minari_s = statistics.median(with_minari(ds.minari_ids["offline"]) for _ in range(max(1, args.repeats // 2)))
+    comp = compose.recipe(ds.composition, sizes)
+    copied = [comp.offline_source, comp.expert_source, *ds.minari_ids.values()]
+    with tempfile.TemporaryDirectory(dir=args.scratch) as scratch:
+        firsts = [first_load(args.name, sizes, copied, Path(scratch)) for _ in range(max(1, args.repeats // 2))]
+    first_s = statistics.median(wall for wall, _ in firsts)
+    flatten_cpu = statistics.median(cpu for _, cpu in firsts)
     rng = np.random.default_rng(0)
     memory = ds.offline.to_memory()
     on_torch = ds.offline.to_torch()
@@ -94,6 +143,8 @@ def main() -> None:
     print(f"  first load after a change         {check_s * 1e3:9.1f} ms   (sha256 of the {cache_mb:.0f} MB cache: "
           f"{cache_mb / max(check_s - ours_s, 1e-9):.0f} MB/s)")
     print(f"  minari load + iterate_episodes    {minari_s * 1e3:9.1f} ms   ratio {minari_s / ours_s:.0f}x faster")
+    print(f"  first load (flatten + caches)     {first_s * 1e3:9.1f} ms   ratio to minari {minari_s / first_s:.1f}x "
+          f"faster (offline split's flatten: {flatten_cpu:.2f} CPU s)")
     print(f"  256-batch, memory-mapped cache    {per_call_us(lambda: ds.offline.sample(256, rng), 2000):9.1f} us")
     print(f"  256-batch, to_memory()            {per_call_us(lambda: memory.sample(256, rng), 2000):9.1f} us")
     print(f"  256-batch, to_torch() on cpu      {per_call_us(lambda: on_torch.sample(256, generator), 2000):9.1f} us")
