@@ -139,13 +139,13 @@ def collect(env: gym.Env, policy: Policy, base: int, *, steps: int | None = None
 def _episodes_needed(steps: int | None, episodes: int | None, min_steps: int, out: list[Episode],
                      total: int) -> int:
     """How many more episodes ``collect`` is expected to need (at least 1), by the mean length so far."""
-    mean = total / len(out) if out else MAX_EPISODE_STEPS_GUESS
+    mean = total / len(out) if out else MEAN_EPISODE_STEPS_GUESS
     if steps is not None:
         return max(1, math.ceil((steps - total) / mean))
     return max(1, episodes - len(out), math.ceil((min_steps - total) / mean))
 
 
-MAX_EPISODE_STEPS_GUESS = 100  # mean episode length assumed before the first chunk comes back
+MEAN_EPISODE_STEPS_GUESS = 100  # mean episode length assumed before the first chunk comes back
 CHUNK_STEPS = 5000  # about this many steps per chunk sent to a worker
 _WORKER_ENVS: list[tuple[EnvSpec, gym.Env]] = []  # a worker's environments, made once per spec
 
@@ -178,7 +178,7 @@ def _rollouts(env: gym.Env, policy: Policy, base: int, pool: WorkerPool,
     jobs = pool.jobs
     pending: deque[tuple[Future, int]] = deque()
     first = 0
-    mean = MAX_EPISODE_STEPS_GUESS
+    mean = MEAN_EPISODE_STEPS_GUESS
     try:
         while True:
             in_flight = sum(count for _, count in pending)
