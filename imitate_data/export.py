@@ -25,7 +25,9 @@ _MINARI_MANAGED = ("observation_space", "action_space", "env_spec", "eval_env_sp
 def export_d4rl(dataset: ImitationDataset, out_dir: Path) -> list[Path]:
     """``<out_dir>/<name>-<split>.hdf5`` with D4RL's keys (observations, actions, rewards,
     terminals, timeouts), ``next_observations`` as in D4RL's later files, and the provenance
-    flag as ``infos/is_expert``; episodes stay consecutive, as ``qlearning_dataset`` expects."""
+    flag as ``infos/is_expert``; episodes stay consecutive, as ``qlearning_dataset`` expects.
+    ``timeouts`` follow D4RL's convention (never true where ``terminals`` is; see
+    ``Transitions.d4rl_timeouts``); the Minari splits keep Gymnasium's flags as recorded."""
     splits = (("offline", dataset.offline), ("expert", dataset.expert))
     need = sum(_d4rl_bytes(t) for _, t in splits)
     out_dir = storage.check_folder(Path(out_dir).expanduser(), "the export folder", need)
@@ -38,8 +40,9 @@ def export_d4rl(dataset: ImitationDataset, out_dir: Path) -> list[Path]:
         os.close(fd)
         try:
             with storage.writing(path, "the export"), h5py.File(tmp, "w") as f:
-                for key in ("observations", "actions", "next_observations", "rewards", "terminals", "timeouts"):
+                for key in ("observations", "actions", "next_observations", "rewards", "terminals"):
                     f.create_dataset(key, data=np.asarray(getattr(transitions, key)))
+                f.create_dataset("timeouts", data=transitions.d4rl_timeouts())  # terminal wins, as in D4RL
                 f.create_dataset("infos/is_expert", data=np.asarray(transitions.is_expert))
                 f.attrs["imitate_data_metadata"] = json.dumps(
                     {k: v for k, v in dataset.metadata.items() if k not in ("observation_space", "action_space")},

@@ -1,14 +1,26 @@
 """Transitions: a split flattened into arrays, the form every learner consumes."""
 from __future__ import annotations
 
+import importlib
+import warnings
 from dataclasses import dataclass, fields
 from functools import cached_property
+from types import ModuleType
 
 import numpy as np
 import torch
 
 BATCH_KEYS = ("observations", "actions", "next_observations", "rewards", "terminals", "timeouts")
 FLOAT_KEYS = ("observations", "actions", "next_observations", "rewards")  # packed in rows, in this order
+
+
+def _optional(module: str, extra: str, what: str) -> ModuleType:
+    """``import module``, or one line naming the extra that installs it."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise ImportError(f"{what}() needs {extra}, which is not installed ({e}): pip install "
+                          f"'imitate-data[{extra}]'.") from None
 
 
 def split_rows(rows, obs_dim: int, act_dim: int) -> dict:
@@ -100,14 +112,62 @@ class Transitions:
         return TorchTransitions(**split_rows(rows, self.observations.shape[1], self.actions.shape[1]), rows=rows,
                                 **tensors)
 
+    def d4rl_timeouts(self) -> np.ndarray:
+        """``timeouts`` as D4RL's files have them: never true where ``terminals`` is (terminal
+        wins). Gymnasium allows both on one step (an episode that terminates on its last
+        allowed step); the Minari data and ``self.timeouts`` keep that as recorded."""
+        return np.asarray(self.timeouts) & ~np.asarray(self.terminals)
+
     def as_d4rl(self, drop_timeouts: bool = False) -> dict[str, np.ndarray]:
-        """The dict of ``d4rl.qlearning_dataset``. D4RL dropped timeout transitions because its
-        flat files had no next observation for them; ours do, so they are kept unless asked."""
-        keep = ~np.asarray(self.timeouts) if drop_timeouts else slice(None)
-        out = {key: np.asarray(getattr(self, key))[keep] for key in BATCH_KEYS}
-        if drop_timeouts:
-            del out["timeouts"]
+        """The dict of ``d4rl.qlearning_dataset``, with D4RL's flags (``d4rl_timeouts``: a step
+        both terminal and truncated is terminal only, which d3rlpy's ``MDPDataset`` requires).
+        D4RL dropped timeout transitions because its flat files had no next observation for
+        them; ours do, so they are kept unless asked (a terminal step is never dropped)."""
+        timeouts = self.d4rl_timeouts()
+        keep = ~timeouts if drop_timeouts else slice(None)
+        out = {key: np.asarray(getattr(self, key))[keep] for key in BATCH_KEYS if key != "timeouts"}
+        if not drop_timeouts:
+            out["timeouts"] = timeouts
         return out
+
+    def to_d3rlpy(self, **kwargs):
+        """A ``d3rlpy.dataset.MDPDataset`` of these transitions (extra ``d3rlpy``), with D4RL's
+        flags (``d4rl_timeouts``: d3rlpy refuses a step that is both). Episodes are this split's;
+        d3rlpy takes each next observation from the following row, which within an episode is
+        ours, and has none for the last step of a truncated episode, which it does not sample
+        (92 of hopper-random+expert's 1.16M transitions). ``kwargs`` go to ``MDPDataset``."""
+        dataset_module = _optional("d3rlpy.dataset", "d3rlpy", "to_d3rlpy")
+        return dataset_module.MDPDataset(
+            observations=np.asarray(self.observations), actions=np.asarray(self.actions),
+            rewards=np.asarray(self.rewards)[:, None], terminals=np.asarray(self.terminals),
+            timeouts=self.d4rl_timeouts(), **kwargs)
+
+    def to_torchrl(self, batch_size: int = 256, **kwargs):
+        """A torchrl ``TensorDictReplayBuffer`` sampling ``batch_size`` transitions uniformly
+        with replacement (extra ``torchrl``), in TorchRL's keys: ``observation``, ``action``,
+        ``is_expert`` and ``next`` with ``observation``, ``reward``, ``terminated``,
+        ``truncated``, ``done`` (Gymnasium's flags, as recorded). The tensors are views of the
+        arrays (of the memory-mapped cache, as loaded): only ``done`` is computed, one byte per
+        transition. The buffer is for sampling; do not extend it. ``kwargs`` go to the buffer."""
+        _optional("tensordict", "torchrl", "to_torchrl")
+        from tensordict import TensorDict
+        from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+
+        def view(array) -> torch.Tensor:
+            with warnings.catch_warnings():  # the cache is mapped read-only; the buffer never writes to it
+                warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+                return torch.from_numpy(np.asarray(array))
+
+        terminated, truncated = view(self.terminals), view(self.timeouts)
+        n = len(self)
+        data = TensorDict({
+            "observation": view(self.observations), "action": view(self.actions), "is_expert": view(self.is_expert),
+            "next": TensorDict({"observation": view(self.next_observations), "reward": view(self.rewards)[:, None],
+                                "terminated": terminated[:, None], "truncated": truncated[:, None],
+                                "done": (terminated | truncated)[:, None]}, batch_size=[n]),
+        }, batch_size=[n])
+        kwargs.setdefault("sampler", RandomSampler())
+        return TensorDictReplayBuffer(storage=TensorStorage(data, max_size=n), batch_size=batch_size, **kwargs)
 
     def observation_stats(self, eps: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
         """Mean and std of the observations (std floored at ``eps``), for standardisation."""

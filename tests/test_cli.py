@@ -38,8 +38,9 @@ def test_build_info_verify_export(tmp_path, capsys, small_dataset):
     assert main(["export", "hopper-random+expert", "--format", "d4rl", "--sizes", SIZES,
                  "--output", str(tmp_path), "--quiet"]) == 0
     with h5py.File(tmp_path / "hopper-random+expert-offline.hdf5", "r") as f:
-        for key in ("observations", "actions", "next_observations", "rewards", "terminals", "timeouts"):
+        for key in ("observations", "actions", "next_observations", "rewards", "terminals"):
             np.testing.assert_array_equal(f[key][()], getattr(small_dataset.offline, key))
+        np.testing.assert_array_equal(f["timeouts"][()], small_dataset.offline.d4rl_timeouts())
         np.testing.assert_array_equal(f["infos/is_expert"][()], small_dataset.offline.is_expert)
     with h5py.File(tmp_path / "hopper-random+expert-expert.hdf5", "r") as f:
         assert len(f["rewards"]) == SMALL.expert_split_steps

@@ -158,7 +158,7 @@ def test_sample_as_d4rl_and_torch(small_dataset):
     d4rl = off.as_d4rl()
     assert set(d4rl) == {"observations", "actions", "next_observations", "rewards", "terminals", "timeouts"}
     dropped = off.as_d4rl(drop_timeouts=True)
-    assert len(dropped["rewards"]) == len(off) - int(off.timeouts.sum()) and "timeouts" not in dropped
+    assert len(dropped["rewards"]) == len(off) - int(off.d4rl_timeouts().sum()) and "timeouts" not in dropped
     tt = off.to_torch()
     import torch
 
