@@ -12,6 +12,7 @@ still load (their zip CRCs are checked) with a warning.
 from __future__ import annotations
 
 import hashlib
+import shutil
 import warnings
 import zipfile
 from dataclasses import asdict, is_dataclass
@@ -139,3 +140,4 @@ def prepare_out(out: Path, resume: bool, overwrite: bool) -> None:
                               "continue it, --overwrite (overwrite=True) to replace it, or another --out.")
     for name in ("checkpoint.pt", "log.csv", "curve.png"):
         (out / name).unlink(missing_ok=True)
+    shutil.rmtree(out / "tensorboard", ignore_errors=True)  # the replaced run's events (train(log="tensorboard"))

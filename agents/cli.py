@@ -41,6 +41,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="bf16 autocast of the updates (fast with AMX; see benchmarks/bench_agents.py)")
     parser.add_argument("--compile", action="store_true",
                         help="torch.compile the algorithm's losses (recoil, bc, bc-all, iqlearn, smodice; see benchmarks/bench_agents.py)")
+    parser.add_argument("--log", default="csv", choices=["csv", "tensorboard"],
+                        help="tensorboard: also write every logged scalar as TensorBoard events in --out/tensorboard "
+                             "(extra tensorboard); log.csv and curve.png are written either way")
     parser.add_argument("--sizes", default=None, help="a non-canonical dataset variant (see imitate-data)")
     parser.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
                         help="algorithm option, e.g. --set beta=0.5 --set divergence=reverse_kl")
@@ -53,8 +56,8 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out or Path("runs") / "agents" / f"{args.algorithm}-{dataset.name}-seed{args.seed}"
         history = train(args.algorithm, dataset, steps=args.steps, seed=args.seed, eval_every=args.eval_every,
                         eval_episodes=args.eval_episodes, out_dir=out, resume=args.resume, overwrite=args.overwrite,
-                        precision=args.precision, compile=args.compile, **_options(args.options))
-    except (ValueError, DatasetError, FileNotFoundError, EnvironmentUnavailable) as e:
+                        precision=args.precision, compile=args.compile, log=args.log, **_options(args.options))
+    except (ValueError, DatasetError, FileNotFoundError, EnvironmentUnavailable, ImportError) as e:
         print(f"imitate-train: error: {e}", file=sys.stderr)
         return 2
     if history:

@@ -14,6 +14,7 @@ import csv
 import dataclasses
 import difflib
 import os
+import shutil
 from pathlib import Path
 from typing import Callable
 
@@ -198,10 +199,46 @@ def _write_log(history: list[dict], path: Path) -> None:
     os.replace(tmp, path)
 
 
+class TensorBoardLog:
+    """Every scalar of the history's rows as TensorBoard events in ``<run>/tensorboard/``: tags
+    ``eval/`` (returns, scores), ``diagnostics/`` (the algorithm's value diagnostics) and
+    ``train/`` (losses and the rest of the last update's logs), at the row's step."""
+
+    FOLDER = "tensorboard"
+    EVAL_KEYS = ("return_mean", "return_std", "normalized_score", "d4rl_normalized_score")
+
+    def __init__(self, out: Path, diagnostics: tuple[str, ...], resume_step: int | None):
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError as e:
+            raise ImportError(f"log='tensorboard' needs tensorboard, which is not installed ({e}): pip install "
+                              "'imitate-data[tensorboard]'.") from None
+        # A resumed run hides what a killed one wrote after its checkpoint (its rows are written again).
+        purge = None if resume_step is None else resume_step + 1
+        self.writer = SummaryWriter(log_dir=str(out / self.FOLDER), purge_step=purge)
+        self.diagnostics = diagnostics
+
+    def tag(self, key: str) -> str:
+        group = "eval" if key in self.EVAL_KEYS else "diagnostics" if key in self.diagnostics else "train"
+        return f"{group}/{key}"
+
+    def write(self, row: dict) -> None:
+        for key, value in row.items():
+            if key != "step":
+                self.writer.add_scalar(self.tag(key), value, row["step"])
+        self.writer.flush()  # readable at once, and nothing of an evaluation is lost to a kill after it
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+LOGS = ("csv", "tensorboard")
+
+
 def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 5000,
           eval_episodes: int = 10, out_dir: str | Path | None = None, resume: bool = False,
           progress: bool = True, device: str = "cpu", precision: str = "fp32", compile: bool = False,
-          overwrite: bool = False, **options) -> list[dict]:
+          overwrite: bool = False, log: str = "csv", **options) -> list[dict]:
     """Train algorithm ``name`` on ``dataset`` (an ``ImitationDataset``); returns the history
     (one row per evaluation: step, return mean/std, normalized scores, last losses).
 
@@ -213,7 +250,11 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
 
     A checkpoint resumes only on the dataset (name, sizes, content) and options it was saved
     with, and only if its hash matches; ``out_dir`` holding an earlier run is refused unless
-    ``resume`` or ``overwrite`` (see ``agents.checkpoint``)."""
+    ``resume`` or ``overwrite`` (see ``agents.checkpoint``).
+
+    ``log="tensorboard"`` also writes every logged scalar as TensorBoard events in
+    ``<out_dir>/tensorboard/`` (extra ``tensorboard``); ``log.csv`` and ``curve.png`` are written
+    either way."""
     from agents import ALGORITHMS
     from imitate_data.storage import atomic_torch_save
 
@@ -225,6 +266,10 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
     if precision not in ("fp32", "bf16"):
         raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
     check_run_arguments(steps=steps, seed=seed, eval_every=eval_every, eval_episodes=eval_episodes)
+    if log not in LOGS:
+        raise ValueError(f"log must be one of {', '.join(map(repr, LOGS))}, got {log!r}")
+    if log == "tensorboard" and out_dir is None:
+        raise ValueError("log='tensorboard' writes into the run folder: pass out_dir (imitate-train --out).")
     algorithm_cls = ALGORITHMS[name]
     cfg = make_config(algorithm_cls, {**algorithm_cls.task_defaults(dataset.composition.task), **options})
     torch.manual_seed(seed)
@@ -253,6 +298,11 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
         step, history = state["step"], state["history"]
     if compile:
         compile_losses(algorithm)
+    board = None
+    if log == "tensorboard":
+        if not resume:  # events of a run killed before its first evaluation (prepare_out kept nothing else)
+            shutil.rmtree(out / TensorBoardLog.FOLDER, ignore_errors=True)
+        board = TensorBoardLog(out, algorithm.diagnostics, step if resume else None)
 
     logs: dict[str, torch.Tensor] = {}
     bar = tqdm(total=steps, initial=step, desc=f"{name} on {dataset.name}", disable=not progress,
@@ -273,6 +323,8 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
                    **{k: float(v) for k, v in logs.items()}}
             history.append(row)
             bar.set_postfix(score=f"{row['normalized_score']:.1f}")
+            if board is not None:
+                board.write(row)
             if out is not None:
                 _write_log(history, out / "log.csv")
                 _plot(history, out / "curve.png", f"{name} on {dataset.name} (seed {seed})", algorithm.diagnostics)
@@ -282,6 +334,8 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
                      "algorithm": algorithm.state_dict(), "generator": generator.get_state(),
                      "torch_rng": torch.get_rng_state(), "history": history}, dataset), checkpoint)
     bar.close()
+    if board is not None:
+        board.close()
     return history
 
 

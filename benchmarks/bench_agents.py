@@ -4,7 +4,10 @@ sampled on-device from TorchTransitions, bf16 autocast, fused Adam, the algorith
 against a plain eager reference written as CORL would (numpy batches converted per step,
 float32, torch's default Adam), same networks, same update code and batch.
 
-    taskset -c 0 python benchmarks/bench_agents.py [--algorithms recoil bc] [--updates 40]
+    taskset -c 0 python benchmarks/bench_agents.py [--algorithms recoil bc] [--updates 40] [--no-d3rlpy]
+
+Where d3rlpy is installed it first times d3rlpy's BC and TD3PlusBC beside ours (``bc``, and
+``oril``, whose core is TD3+BC) on the same split and batch size (``d3rlpy_peers``).
 
 Measured on a small hopper-random+expert variant built from a throwaway zoo in a temporary
 Minari root (the data's content does not change the cost of an update). Interleaved rounds
@@ -14,6 +17,7 @@ rounds' ours / reference, so that drifts of the machine's speed cancel within a 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import statistics
 import sys
@@ -43,11 +47,11 @@ def small_dataset():
     return load_dataset("hopper-random+expert", sizes=sizes, progress=False)
 
 
-def ours(algorithm, data, updates: int, generator) -> float:
+def ours(algorithm, data, updates: int, generator, autocast: bool = True) -> float:
     start = time.perf_counter()
     for _ in range(updates):
         batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
             algorithm.update(batch)
     return updates / (time.perf_counter() - start)
 
@@ -77,14 +81,74 @@ def corl_reference(algorithm, expert, offline, updates: int, rng) -> float:
     return updates / (time.perf_counter() - start)
 
 
+# d3rlpy's peers of ours: (our algorithm, d3rlpy's config, the split both train on).
+D3RLPY_PEERS = (("bc", "BCConfig", "expert"), ("oril", "TD3PlusBCConfig", "offline"))
+
+
+def d3rlpy_rates(algo, dataset, batch_size: int, updates: int) -> tuple[float, float]:
+    """d3rlpy's updates/s on one pre-sampled batch (the update alone: its own conversion to
+    tensors and its step) and with its sampler (``sample_transition_batch`` each step, as ``fit``)."""
+    batch = dataset.sample_transition_batch(batch_size)
+    start = time.perf_counter()
+    for _ in range(updates):
+        algo.update(batch)
+    alone = updates / (time.perf_counter() - start)
+    start = time.perf_counter()
+    for _ in range(updates):
+        algo.update(dataset.sample_transition_batch(batch_size))
+    return alone, updates / (time.perf_counter() - start)
+
+
+def d3rlpy_peers(dataset, updates: int, rounds: int) -> None:
+    """d3rlpy's BC and TD3PlusBC beside ours (``bc``, and ``oril``, whose core is TD3+BC) on the
+    same split, batch size, thread and core: updates/s and ours / d3rlpy, eager fp32 and as
+    ``train(precision="bf16", compile=True)``."""
+    import d3rlpy
+
+    print(f"\n{'vs d3rlpy ' + d3rlpy.__version__:18s} {'batch':>6s} {'d3rlpy/s':>9s} {'+sampler':>9s} "
+          f"{'ours fp32':>10s} {'ours bf16+c':>11s} {'fp32 ratio':>10s} {'bf16+c ratio':>12s}")
+    for name, config_name, split in D3RLPY_PEERS:
+        cls = ALGORITHMS[name]
+        cfg = make_config(cls, {"disc_steps": 0} if "disc_steps" in cls.Config.__dataclass_fields__ else {})
+        batch_size = cfg.batch_size
+        peer_data = getattr(dataset, split).to_d3rlpy()
+        peer = getattr(d3rlpy.algos, config_name)(batch_size=batch_size).create(device="cpu:0")
+        peer.build_with_dataset(peer_data)
+        data = prepare(dataset, getattr(cfg, "standardize", False), getattr(cfg, "absorbing", False))
+        torch.manual_seed(0)
+        eager, fast = (cls(data.obs_dim, data.act_dim, cfg, 10 * updates) for _ in range(2))
+        compile_losses(fast)
+        generator = torch.Generator().manual_seed(0)
+        ours(fast, data, 3, generator)  # compilation, not timed
+        d3rlpy_rates(peer, peer_data, batch_size, 3)
+        alone, sampled, fp32, bf16 = [], [], [], []
+        for _ in range(rounds):
+            a, b = d3rlpy_rates(peer, peer_data, batch_size, updates)
+            alone.append(a)
+            sampled.append(b)
+            fp32.append(ours(eager, data, updates, generator, autocast=False))
+            bf16.append(ours(fast, data, updates, generator))
+        med = statistics.median
+        print(f"{name + ' / ' + config_name[:-6]:18s} {batch_size:6d} {med(alone):9.1f} {med(sampled):9.1f} "
+              f"{med(fp32):10.1f} {med(bf16):11.1f} {med(f / a for f, a in zip(fp32, alone)):9.2f}x "
+              f"{med(f / a for f, a in zip(bf16, alone)):11.2f}x")
+    print("ratios: ours / d3rlpy's update alone (one pre-sampled batch); +sampler: d3rlpy sampling each batch itself")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algorithms", nargs="*", default=list(ALGORITHMS))
     parser.add_argument("--updates", type=int, default=40)
     parser.add_argument("--rounds", type=int, default=9)
+    parser.add_argument("--no-d3rlpy", action="store_true", help="skip the d3rlpy peers (run where d3rlpy is installed)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     dataset = small_dataset()
+    if not args.no_d3rlpy and importlib.util.find_spec("d3rlpy") is not None:
+        d3rlpy_peers(dataset, args.updates, args.rounds)
+    elif not args.no_d3rlpy:
+        print("d3rlpy is not installed: no peer ratios (pip install 'imitate-data[d3rlpy]' in its own environment, "
+              "see README 'Use with other libraries')")
     print(f"{'algorithm':18s} {'batch':>16s} {'reference/s':>12s} {'ours/s':>8s} {'ratio':>6s}")
     for name in args.algorithms:
         cls = ALGORITHMS[name]

@@ -9,6 +9,7 @@ any two sources, which is how imported data (``importers``) is composed too.
 from __future__ import annotations
 
 import shutil
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol
@@ -89,6 +90,9 @@ def status(comp: Composition, sizes: DatasetSizes) -> list[str]:
     """What stands between ``comp`` and a ready-to-load dataset (empty: ready)."""
     problems = [p for level in (comp.offline_level, "expert")
                 if (p := _source_is_current(comp.task, level, sizes)) is not None]
+    if problems:  # a split copied without its sources: say so, not only that a source is not built
+        problems += [storage.missing_sources_message(sid, missing) for sid in recipe(comp, sizes).split_ids.values()
+                     if storage.exists(sid) and (missing := storage.missing_sources(sid))]
     return problems or splits_status(recipe(comp, sizes), check_sources=False)
 
 
@@ -195,9 +199,19 @@ def build(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = T
             problem = _source_is_current(comp.task, level, sizes)
             if problem is None:
                 continue
-            if storage.exists(source_id(comp.task, level, sizes)):
+            sid = source_id(comp.task, level, sizes)
+            if storage.exists(sid):
                 raise DatasetError(f"{problem}. Re-record it with {rebuild_hint(comp.name, sizes)}.")
-            _record_source(comp.task, level, sizes, zoo, progress)
+            linked = [split for split in recipe(comp, sizes).split_ids.values()
+                      if storage.exists(split) and sid in storage.missing_sources(split)]
+            if linked and progress:  # minutes of recording that the user did not ask for: say why
+                from tqdm import tqdm
+
+                tqdm.write(f"{sid} is missing, but {linked[0]} links to its episodes (a split copied without its "
+                           "sources?): re-recording it from the shipped zoo (deterministic, so the split stays "
+                           "valid). Copy the sources with the splits, or use `imitate-data export --format minari`, "
+                           "to skip this.", file=sys.stderr)
+            _record_source(comp.task, level, sizes, zoo, progress, "re-record missing source" if linked else "record")
         _compose(comp, sizes, progress)
     return comp
 
@@ -252,7 +266,7 @@ def _provenance(task: str, sizes: DatasetSizes, **extra) -> dict:
 
 
 def _record_source(task: str, level: str, sizes: DatasetSizes, zoo: dict[str, policies.Policy],
-                   progress: bool) -> None:
+                   progress: bool, verb: str = "record") -> None:
     env = gym.make(env_id(task))
     ref = reference_scores(task, sizes, zoo["expert"], progress)
     policy = policies.load_policy(task, "random", env.action_space) if level == "random" else zoo[level]
@@ -260,10 +274,10 @@ def _record_source(task: str, level: str, sizes: DatasetSizes, zoo: dict[str, po
     sid = source_id(task, level, sizes)
     if level == "expert":
         episodes = collect(env, policy, seed, episodes=sizes.expert_source_trajectories(task),
-                           min_steps=sizes.expert_split_steps, progress=progress, desc=f"record {sid}")
+                           min_steps=sizes.expert_split_steps, progress=progress, desc=f"{verb} {sid}")
     else:
         episodes = collect(env, policy, seed, steps=sizes.offline_steps, progress=progress,
-                           desc=f"record {sid}")
+                           desc=f"{verb} {sid}")
     metadata = {
         **_common_metadata(task, sizes, ref),
         "algorithm_name": LEVEL_ALGORITHMS[level],

@@ -87,6 +87,9 @@ class ImitationDataset:
         """Both splits as ``minari.MinariDataset`` objects."""
         import minari
 
+        for sid in self.minari_ids.values():  # else Minari fails on the first episode, naming no file
+            if missing := storage.missing_sources(sid):
+                raise DatasetError(storage.missing_sources_message(sid, missing))
         with storage.minari_env():  # Minari reads MINARI_DATASETS_PATH itself: give it the absolute root
             return {split: minari.load_dataset(sid) for split, sid in self.minari_ids.items()}
 

@@ -256,6 +256,34 @@ class EpisodeLink:
     sha256: str
 
 
+def stored_space(space: gym.Space) -> gym.Space:
+    """``space`` as the data is stored: a floating ``Box`` becomes float32, the dtype of every
+    observation and action written here (MuJoCo declares float64 observations)."""
+    if isinstance(space, gym.spaces.Box) and np.issubdtype(space.dtype, np.floating) and space.dtype != np.float32:
+        return gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), space.shape, np.float32)
+    return space
+
+
+def missing_sources(dataset_id: str) -> list[str]:
+    """The sources whose episodes split ``dataset_id`` links to and that are not in this Minari
+    root (a split folder copied without them); empty for datasets that hold their own episodes."""
+    recorded = read_metadata(dataset_id).get("imitate_data", {})
+    if recorded.get("split") != "offline":  # the expert split holds copies of its episodes
+        return []
+    sources = recorded.get("sources") or {}
+    return [sid for sid in sources if not (dataset_path(sid) / "data" / "main_data.hdf5").is_file()]
+
+
+def missing_sources_message(dataset_id: str, missing: list[str]) -> str:
+    """What to do about ``missing_sources``: copy them too, or export a standalone copy."""
+    name = read_metadata(dataset_id).get("imitate_data", {}).get("composition", "NAME")
+    folders = ", ".join(str(dataset_path(sid)) for sid in missing)
+    return (f"{dataset_id} links to the episodes of {', '.join(missing)}, which {'is' if len(missing) == 1 else 'are'} "
+            f"not in the Minari root {minari_root()} (a split holds links to its sources, not their data). Copy the "
+            f"source folder{'s' if len(missing) > 1 else ''} too ({folders}), or make a standalone copy with "
+            f"`imitate-data export {name} --format minari` where the sources are.")
+
+
 def write_minari_dataset(dataset_id: str, env: gym.Env, metadata: dict,
                          episodes: list[Episode] | None = None, sources: list[str] | None = None,
                          links: list[EpisodeLink] | None = None) -> None:
@@ -267,8 +295,8 @@ def write_minari_dataset(dataset_id: str, env: gym.Env, metadata: dict,
     final = dataset_path(dataset_id)
     with writing(final, "dataset"), staging_dir(final) as tmp:
         data = tmp / "data"
-        storage = MinariStorage.new(data, observation_space=env.observation_space,
-                                    action_space=env.action_space, env_spec=env.spec)
+        storage = MinariStorage.new(data, observation_space=stored_space(env.observation_space),
+                                    action_space=stored_space(env.action_space), env_spec=env.spec)
         digests: list[str] = []
         with h5py.File(data / "main_data.hdf5", "w", track_order=True) as f:
             if episodes is not None:
@@ -439,6 +467,9 @@ class EpisodeGroups:
             if not path.is_relative_to(minari_root()):
                 raise DatasetError(f"{self._dataset_id} episode {i} links to {path}, outside the Minari root "
                                    f"{minari_root()}: the file is corrupt or was not written by imitate-data.")
+            if not path.is_file() and path.parent.name == "data":  # a split copied without its sources
+                missing = missing_sources(self._dataset_id) or [path.parent.parent.relative_to(minari_root()).as_posix()]
+                raise DatasetError(missing_sources_message(self._dataset_id, missing))
             try:
                 self._targets[link.filename] = self._stack.enter_context(h5py.File(path, "r"))
             except (OSError, ValueError) as e:

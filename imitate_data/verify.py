@@ -87,7 +87,9 @@ def verify(name: str, sizes: DatasetSizes = DatasetSizes(), progress: bool = Tru
     ids = [recipe.offline_source, recipe.expert_source, *recipe.split_ids.values()]
     missing = [sid for sid in ids if not storage.exists(sid)]
     if missing:
-        return [f"{sid} is not built" for sid in missing]
+        copied = [storage.missing_sources_message(sid, gone) for sid in recipe.split_ids.values()
+                  if storage.exists(sid) and (gone := storage.missing_sources(sid))]  # a split copied alone
+        return [f"{sid} is not built" for sid in missing] + copied
     problems = [p for sid in ids for p in verify_minari_dataset(sid, progress)]
     # Zoo data is also checked against the shipped policies; imports have no inputs here to compare.
     try:

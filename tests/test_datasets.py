@@ -119,6 +119,50 @@ def test_splits_link_to_sources_instead_of_copying(small_dataset):
         assert isinstance(f.get("episode_0", getlink=True), h5py.ExternalLink)
 
 
+def test_declared_spaces_match_the_stored_dtype(small_dataset):
+    for sid in small_dataset.minari_ids.values():
+        dataset = minari.load_dataset(sid)
+        episode = next(iter(dataset.iterate_episodes()))
+        assert dataset.observation_space.dtype == episode.observations.dtype == np.float32
+        assert dataset.action_space.dtype == episode.actions.dtype == np.float32
+        assert dataset.observation_space.contains(episode.observations[0])
+
+
+def copy_splits_without_sources(small_dataset, session_env, root) -> None:
+    for sid in small_dataset.minari_ids.values():
+        shutil.copytree(os.path.join(session_env["MINARI_DATASETS_PATH"], sid), root / sid)
+
+
+def test_a_split_copied_without_its_sources_names_them_and_the_fix(small_dataset, session_env, fresh_root):
+    copy_splits_without_sources(small_dataset, session_env, fresh_root)
+    offline = small_dataset.minari_ids["offline"]
+    sources = [source_id("hopper", level, SMALL) for level in ("random", "expert")]
+    assert storage.missing_sources(offline) == sources
+    assert storage.missing_sources(small_dataset.minari_ids["expert"]) == []  # it holds its own episodes
+    fix = r"Copy the source folders too .*`imitate-data export hopper-random\+expert --format minari`"
+    with pytest.raises(DatasetError, match=f"{offline} links to the episodes of {sources[0]}, {sources[1]}, which are "
+                                           f"not in the Minari root .*{fix}"):
+        load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    with pytest.raises(DatasetError, match=fix):  # Minari itself would fail on the first episode, naming no file
+        from imitate_data.dataset import ImitationDataset
+
+        ImitationDataset(**{**small_dataset.__dict__}).minari_datasets()
+    with pytest.raises(DatasetError, match=f"{offline} links to the episodes of {sources[0]}, {sources[1]}, which"):
+        storage.flatten(offline)  # what a rebuild of its cache, or an export, reads
+    assert any(p.startswith(f"{offline} links to the episodes of") for p in verify("hopper-random+expert", SMALL))
+
+
+def test_load_dataset_says_when_it_re_records_a_missing_source(small_dataset, session_env, fresh_root, capsys):
+    copy_splits_without_sources(small_dataset, session_env, fresh_root)
+    again = load_dataset("hopper-random+expert", sizes=SMALL, progress=True)
+    err = capsys.readouterr().err
+    random_source = source_id("hopper", "random", SMALL)
+    assert f"{random_source} is missing, but {small_dataset.minari_ids['offline']} links to its episodes" in err
+    assert f"re-record missing source {random_source}" in err  # the progress bar's label
+    assert again.metadata["content_sha256"] == small_dataset.metadata["content_sha256"]
+    np.testing.assert_array_equal(again.offline.observations, small_dataset.offline.observations)
+
+
 def test_metadata_reference_scores_and_provenance(small_dataset):
     meta = small_dataset.metadata
     assert meta["num_episodes_average_score"] == SMALL.reference_episodes

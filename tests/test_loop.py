@@ -1,0 +1,83 @@
+"""agents/loop.py's logs: TensorBoard events beside the default log.csv and curve.png."""
+from __future__ import annotations
+
+import sys
+
+import pytest
+
+from agents import ALGORITHMS, train
+from agents.cli import main as train_cli
+from conftest import SMALL
+
+SIZES_ARG = ",".join(f"{k}={v}" for k, v in SMALL.__dict__.items())
+KWARGS = dict(steps=40, eval_every=20, eval_episodes=1, progress=False, seed=1)
+
+
+def read_events(folder) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(folder))
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
+@pytest.mark.parametrize("name", ["bc", "recoil"])  # recoil: the value diagnostics
+def test_tensorboard_gets_every_logged_scalar_and_the_csv_stays_identical(name, small_dataset, tmp_path):
+    pytest.importorskip("tensorboard")
+    plain = train(name, small_dataset, out_dir=tmp_path / "csv", **KWARGS)
+    history = train(name, small_dataset, out_dir=tmp_path / "tb", log="tensorboard", **KWARGS)
+    assert history == plain
+    assert (tmp_path / "tb" / "log.csv").read_bytes() == (tmp_path / "csv" / "log.csv").read_bytes()
+    assert (tmp_path / "tb" / "curve.png").exists() and not (tmp_path / "csv" / "tensorboard").exists()
+    scalars = read_events(tmp_path / "tb" / "tensorboard")
+    diagnostics = ALGORITHMS[name].diagnostics
+    expected = {("eval" if key in ("return_mean", "return_std", "normalized_score", "d4rl_normalized_score")
+                 else "diagnostics" if key in diagnostics else "train") + f"/{key}": key
+                for key in history[0] if key != "step"}
+    assert set(scalars) == set(expected)
+    assert any(tag.startswith("train/") for tag in scalars)
+    if diagnostics:
+        assert {f"diagnostics/{key}" for key in diagnostics} <= set(scalars)
+    for tag, key in expected.items():
+        assert [step for step, _ in scalars[tag]] == [row["step"] for row in history]
+        assert [value for _, value in scalars[tag]] == pytest.approx([row[key] for row in history], rel=1e-6)
+
+
+def test_tensorboard_resume_has_each_step_once(small_dataset, tmp_path, monkeypatch):
+    pytest.importorskip("tensorboard")
+    original = ALGORITHMS["bc"].update
+    calls = {"n": 0}
+
+    def interrupted(self, batch):
+        calls["n"] += 1
+        if calls["n"] == 30:
+            raise KeyboardInterrupt
+        return original(self, batch)
+
+    monkeypatch.setattr(ALGORITHMS["bc"], "update", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train("bc", small_dataset, out_dir=tmp_path, log="tensorboard", **KWARGS)
+    monkeypatch.setattr(ALGORITHMS["bc"], "update", original)
+    history = train("bc", small_dataset, out_dir=tmp_path, log="tensorboard", resume=True, **KWARGS)
+    scalars = read_events(tmp_path / "tensorboard")
+    assert [step for step, _ in scalars["eval/normalized_score"]] == [20, 40]
+    assert [v for _, v in scalars["eval/normalized_score"]] == pytest.approx([r["normalized_score"] for r in history])
+
+
+def test_tensorboard_cli_and_clear_errors(small_dataset, tmp_path, monkeypatch, capsys):
+    pytest.importorskip("tensorboard")
+    out = tmp_path / "run"
+    assert train_cli(["bc", "--dataset", "hopper-random+expert", "--sizes", SIZES_ARG, "--steps", "20",
+                      "--eval-every", "20", "--eval-episodes", "1", "--out", str(out), "--log", "tensorboard"]) == 0
+    assert "eval/normalized_score" in read_events(out / "tensorboard")
+    with pytest.raises(ValueError, match="log must be one of 'csv', 'tensorboard', got 'wandb'"):
+        train("bc", small_dataset, log="wandb", **KWARGS)
+    with pytest.raises(ValueError, match="log='tensorboard' writes into the run folder: pass out_dir"):
+        train("bc", small_dataset, log="tensorboard", **KWARGS)
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # as if tensorboard were not installed
+    capsys.readouterr()
+    assert train_cli(["bc", "--sizes", SIZES_ARG, "--steps", "20", "--out", str(tmp_path / "other"),
+                      "--log", "tensorboard"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "needs tensorboard, which is not installed" in err and "pip install 'imitate-data[tensorboard]'" in err
+    assert len(err.splitlines()) == 1
