@@ -143,3 +143,19 @@ def test_torchrl_keeps_gymnasiums_flags():
     pytest.importorskip("torchrl")
     storage = two_episodes().to_torchrl()._storage._storage
     assert bool(storage["next", "terminated"][4]) and bool(storage["next", "truncated"][4])
+
+
+def test_d3rlpy_bc_and_td3plusbc_fit_and_evaluate_in_the_datasets_env(small_dataset):
+    """What a d3rlpy user does: one call of ours, then d3rlpy's own fit and evaluator (Hopper-v5)."""
+    d3rlpy = pytest.importorskip("d3rlpy")
+    from d3rlpy.logging import NoopAdapterFactory
+    from d3rlpy.metrics import EnvironmentEvaluator
+
+    for config, split in ((d3rlpy.algos.BCConfig(batch_size=64), small_dataset.expert),
+                          (d3rlpy.algos.TD3PlusBCConfig(batch_size=64), small_dataset.offline)):
+        algo = config.create(device="cpu:0")
+        results = algo.fit(split.to_d3rlpy(), n_steps=20, n_steps_per_epoch=20, show_progress=False,
+                           evaluators={"env": EnvironmentEvaluator(small_dataset.make_env(), n_trials=1)},
+                           logger_adapter=NoopAdapterFactory())
+        epoch, metrics = results[-1]
+        assert epoch == 1 and np.isfinite(metrics["env"]) and metrics["env"] > 0  # a Hopper return
