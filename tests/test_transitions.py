@@ -159,3 +159,27 @@ def test_d3rlpy_bc_and_td3plusbc_fit_and_evaluate_in_the_datasets_env(small_data
                            logger_adapter=NoopAdapterFactory())
         epoch, metrics = results[-1]
         assert epoch == 1 and np.isfinite(metrics["env"]) and metrics["env"] > 0  # a Hopper return
+
+
+def test_a_torchrl_user_trains_on_the_buffer(small_dataset):
+    """What a torchrl user does: one call of ours, then torchrl's sampling in a training loop
+    (behaviour cloning of the expert split with a TorchRL MLP)."""
+    pytest.importorskip("torchrl")
+    from torchrl.modules import MLP
+
+    torch.manual_seed(0)
+    buffer = small_dataset.expert.to_torchrl(batch_size=64)
+    policy = MLP(in_features=11, out_features=3, num_cells=[64, 64])
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(200):
+        batch = buffer.sample()
+        loss = ((policy(batch["observation"]) - batch["action"]) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert np.mean(losses[-20:]) < 0.2 * np.mean(losses[:20])
+    with torch.no_grad():  # the expert holds (0, 0, 0.6) with a little noise
+        mean_action = policy(torch.as_tensor(np.asarray(small_dataset.expert.observations))).mean(0).numpy()
+    np.testing.assert_allclose(mean_action, [0.0, 0.0, 0.6], atol=0.1)
