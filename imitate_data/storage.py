@@ -267,7 +267,10 @@ def stored_space(space: gym.Space) -> gym.Space:
 def missing_sources(dataset_id: str) -> list[str]:
     """The sources whose episodes split ``dataset_id`` links to and that are not in this Minari
     root (a split folder copied without them); empty for datasets that hold their own episodes."""
-    recorded = read_metadata(dataset_id).get("imitate_data", {})
+    try:
+        recorded = read_metadata(dataset_id).get("imitate_data", {})
+    except DatasetError:  # a damaged metadata.json is reported where it is read for the data
+        return []
     if recorded.get("split") != "offline":  # the expert split holds copies of its episodes
         return []
     sources = recorded.get("sources") or {}

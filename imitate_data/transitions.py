@@ -6,9 +6,14 @@ import warnings
 from dataclasses import dataclass, fields
 from functools import cached_property
 from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:  # optional extras: imported only by the methods that need them
+    from d3rlpy.dataset import MDPDataset
+    from torchrl.data import TensorDictReplayBuffer
 
 BATCH_KEYS = ("observations", "actions", "next_observations", "rewards", "terminals", "timeouts")
 FLOAT_KEYS = ("observations", "actions", "next_observations", "rewards")  # packed in rows, in this order
@@ -130,7 +135,7 @@ class Transitions:
             out["timeouts"] = timeouts
         return out
 
-    def to_d3rlpy(self, **kwargs):
+    def to_d3rlpy(self, **kwargs) -> MDPDataset:
         """A ``d3rlpy.dataset.MDPDataset`` of these transitions (extra ``d3rlpy``), with D4RL's
         flags (``d4rl_timeouts``: d3rlpy refuses a step that is both). Episodes are this split's;
         d3rlpy takes each next observation from the following row, which within an episode is
@@ -142,7 +147,7 @@ class Transitions:
             rewards=np.asarray(self.rewards)[:, None], terminals=np.asarray(self.terminals),
             timeouts=self.d4rl_timeouts(), **kwargs)
 
-    def to_torchrl(self, batch_size: int = 256, **kwargs):
+    def to_torchrl(self, batch_size: int = 256, **kwargs) -> TensorDictReplayBuffer:
         """A torchrl ``TensorDictReplayBuffer`` sampling ``batch_size`` transitions uniformly
         with replacement (extra ``torchrl``), in TorchRL's keys: ``observation``, ``action``,
         ``is_expert`` and ``next`` with ``observation``, ``reward``, ``terminated``,
