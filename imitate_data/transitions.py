@@ -153,10 +153,12 @@ class Transitions:
         ``is_expert`` and ``next`` with ``observation``, ``reward``, ``terminated``,
         ``truncated``, ``done`` (Gymnasium's flags, as recorded). The tensors are views of the
         arrays (of the memory-mapped cache, as loaded): only ``done`` is computed, one byte per
-        transition. The buffer is for sampling; do not extend it. ``kwargs`` go to the buffer."""
+        transition. The buffer is for sampling: its writer refuses ``extend`` (torchrl's
+        ``ImmutableDatasetWriter``, as its own offline datasets), which would write into the
+        read-only cache. ``kwargs`` go to the buffer."""
         _optional("tensordict", "torchrl", "to_torchrl")
         from tensordict import TensorDict
-        from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+        from torchrl.data import ImmutableDatasetWriter, RandomSampler, TensorDictReplayBuffer, TensorStorage
 
         def view(array) -> torch.Tensor:
             with warnings.catch_warnings():  # the cache is mapped read-only; the buffer never writes to it
@@ -172,6 +174,7 @@ class Transitions:
                                 "done": (terminated | truncated)[:, None]}, batch_size=[n]),
         }, batch_size=[n])
         kwargs.setdefault("sampler", RandomSampler())
+        kwargs.setdefault("writer", ImmutableDatasetWriter())
         return TensorDictReplayBuffer(storage=TensorStorage(data, max_size=n), batch_size=batch_size, **kwargs)
 
     def observation_stats(self, eps: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:

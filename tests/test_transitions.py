@@ -139,10 +139,13 @@ def test_to_torchrl_samples_our_arrays_without_copying_them(small_dataset):
     np.testing.assert_array_equal(batch["next", "done"][:, 0].numpy(), off.terminals[idx] | off.timeouts[idx])
 
 
-def test_torchrl_keeps_gymnasiums_flags():
+def test_torchrl_keeps_gymnasiums_flags_and_refuses_writes():
     pytest.importorskip("torchrl")
-    storage = two_episodes().to_torchrl()._storage._storage
+    buffer = two_episodes().to_torchrl()
+    storage = buffer._storage._storage
     assert bool(storage["next", "terminated"][4]) and bool(storage["next", "truncated"][4])
+    with pytest.raises(RuntimeError, match="doesn.t allow writing"):  # it would write into the read-only cache
+        buffer.extend(storage[:2].clone())
 
 
 def test_d3rlpy_bc_and_td3plusbc_fit_and_evaluate_in_the_datasets_env(small_dataset):
