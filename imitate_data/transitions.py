@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import importlib
-import warnings
 from dataclasses import dataclass, fields
 from functools import cached_property
 from types import ModuleType
@@ -153,29 +152,15 @@ class Transitions:
         ``is_expert`` and ``next`` with ``observation``, ``reward``, ``terminated``,
         ``truncated``, ``done`` (Gymnasium's flags, as recorded). The tensors are views of the
         arrays (of the memory-mapped cache, as loaded): only ``done`` is computed, one byte per
-        transition. The buffer is for sampling: its writer refuses ``extend`` (torchrl's
-        ``ImmutableDatasetWriter``, as its own offline datasets), which would write into the
-        read-only cache. ``kwargs`` go to the buffer."""
+        transition; a batch's float fields are gathered from the cache's packed rows at once
+        (``torchrl_buffer.PackedStorage``). The buffer is for sampling: its writer refuses
+        ``extend`` (torchrl's ``ImmutableDatasetWriter``, as its own offline datasets), which
+        would write into the read-only cache. ``kwargs`` go to the buffer."""
         _optional("tensordict", "torchrl", "to_torchrl")
-        from tensordict import TensorDict
-        from torchrl.data import ImmutableDatasetWriter, RandomSampler, TensorDictReplayBuffer, TensorStorage
+        _optional("torchrl", "torchrl", "to_torchrl")
+        from imitate_data.torchrl_buffer import replay_buffer
 
-        def view(array) -> torch.Tensor:
-            with warnings.catch_warnings():  # the cache is mapped read-only; the buffer never writes to it
-                warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
-                return torch.from_numpy(np.asarray(array))
-
-        terminated, truncated = view(self.terminals), view(self.timeouts)
-        n = len(self)
-        data = TensorDict({
-            "observation": view(self.observations), "action": view(self.actions), "is_expert": view(self.is_expert),
-            "next": TensorDict({"observation": view(self.next_observations), "reward": view(self.rewards)[:, None],
-                                "terminated": terminated[:, None], "truncated": truncated[:, None],
-                                "done": (terminated | truncated)[:, None]}, batch_size=[n]),
-        }, batch_size=[n])
-        kwargs.setdefault("sampler", RandomSampler())
-        kwargs.setdefault("writer", ImmutableDatasetWriter())
-        return TensorDictReplayBuffer(storage=TensorStorage(data, max_size=n), batch_size=batch_size, **kwargs)
+        return replay_buffer(self, batch_size, **kwargs)
 
     def observation_stats(self, eps: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
         """Mean and std of the observations (std floored at ``eps``), for standardisation."""

@@ -125,6 +125,7 @@ def test_to_torchrl_samples_our_arrays_without_copying_them(small_dataset):
     assert len(buffer) == len(off)
     storage = buffer._storage._storage  # the TensorDict the buffer holds: views of the mapped cache
     assert storage["observation"].data_ptr() == np.asarray(off.observations).ctypes.data
+    assert buffer._storage._rows.data_ptr() == np.asarray(off.observations).ctypes.data  # the packed rows it gathers
     assert storage["next", "reward"].data_ptr() == np.asarray(off.rewards).ctypes.data
     torch.manual_seed(0)
     batch = buffer.sample()
@@ -141,11 +142,17 @@ def test_to_torchrl_samples_our_arrays_without_copying_them(small_dataset):
 
 def test_torchrl_keeps_gymnasiums_flags_and_refuses_writes():
     pytest.importorskip("torchrl")
-    buffer = two_episodes().to_torchrl()
+    buffer = two_episodes().to_torchrl(batch_size=16)
     storage = buffer._storage._storage
     assert bool(storage["next", "terminated"][4]) and bool(storage["next", "truncated"][4])
     with pytest.raises(RuntimeError, match="doesn.t allow writing"):  # it would write into the read-only cache
         buffer.extend(storage[:2].clone())
+    # Arrays not laid out as the cache: torchrl's own storage, the same batches.
+    from torchrl.data import TensorStorage
+
+    assert type(buffer._storage) is TensorStorage
+    batch = buffer.sample()
+    np.testing.assert_array_equal(batch["observation"].numpy(), two_episodes().observations[batch["index"].numpy()])
 
 
 def test_d3rlpy_bc_and_td3plusbc_fit_and_evaluate_in_the_datasets_env(small_dataset):
