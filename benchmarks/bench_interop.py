@@ -46,11 +46,17 @@ def main() -> None:
     tensors = split.to_torch()
     print(f"{'TorchTransitions.sample':34s} {rate(lambda: tensors.sample(args.batch, generator), args.seconds, args.rounds):9.0f} batches/s")
     if importlib.util.find_spec("torchrl") is not None:
+        from torchrl.data import TensorDictReplayBuffer, TensorStorage  # imported before the build is timed
+
         start = time.perf_counter()
         buffer = split.to_torchrl(batch_size=args.batch)
         built = time.perf_counter() - start
         print(f"{'to_torchrl() + buffer.sample()':34s} {rate(buffer.sample, args.seconds, args.rounds):9.0f} batches/s "
               f"(built in {built * 1e3:.1f} ms)")
+        # The same views in torchrl's own storage (one gather per field): what PackedStorage saves.
+        plain = TensorDictReplayBuffer(storage=TensorStorage(buffer._storage._storage, max_size=len(split)),
+                                       batch_size=args.batch)
+        print(f"{'  same views, torchrl TensorStorage':34s} {rate(plain.sample, args.seconds, args.rounds):9.0f} batches/s")
     else:
         print("torchrl is not installed: pip install 'imitate-data[torchrl]'")
     if importlib.util.find_spec("d3rlpy") is not None:
