@@ -207,15 +207,20 @@ class TensorBoardLog:
     FOLDER = "tensorboard"
     EVAL_KEYS = ("return_mean", "return_std", "normalized_score", "d4rl_normalized_score")
 
-    def __init__(self, out: Path, diagnostics: tuple[str, ...], resume_step: int | None):
+    @staticmethod
+    def writer_class() -> type:
+        """torch's ``SummaryWriter``, or one line naming the extra that installs TensorBoard."""
         try:
             from torch.utils.tensorboard import SummaryWriter
         except ImportError as e:
             raise ImportError(f"log='tensorboard' needs tensorboard, which is not installed ({e}): pip install "
                               "'imitate-data[tensorboard]'.") from None
+        return SummaryWriter
+
+    def __init__(self, out: Path, diagnostics: tuple[str, ...], resume_step: int | None):
         # A resumed run hides what a killed one wrote after its checkpoint (its rows are written again).
         purge = None if resume_step is None else resume_step + 1
-        self.writer = SummaryWriter(log_dir=str(out / self.FOLDER), purge_step=purge)
+        self.writer = self.writer_class()(log_dir=str(out / self.FOLDER), purge_step=purge)
         self.diagnostics = diagnostics
 
     def tag(self, key: str) -> str:
@@ -270,6 +275,8 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
         raise ValueError(f"log must be one of {', '.join(map(repr, LOGS))}, got {log!r}")
     if log == "tensorboard" and out_dir is None:
         raise ValueError("log='tensorboard' writes into the run folder: pass out_dir (imitate-train --out).")
+    if log == "tensorboard":
+        TensorBoardLog.writer_class()  # a missing library fails before anything is written
     algorithm_cls = ALGORITHMS[name]
     cfg = make_config(algorithm_cls, {**algorithm_cls.task_defaults(dataset.composition.task), **options})
     torch.manual_seed(seed)

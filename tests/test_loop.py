@@ -64,12 +64,15 @@ def test_tensorboard_resume_has_each_step_once(small_dataset, tmp_path, monkeypa
     assert [v for _, v in scalars["eval/normalized_score"]] == pytest.approx([r["normalized_score"] for r in history])
 
 
-def test_tensorboard_cli_and_clear_errors(small_dataset, tmp_path, monkeypatch, capsys):
+def test_tensorboard_from_the_cli(tmp_path):
     pytest.importorskip("tensorboard")
     out = tmp_path / "run"
     assert train_cli(["bc", "--dataset", "hopper-random+expert", "--sizes", SIZES_ARG, "--steps", "20",
                       "--eval-every", "20", "--eval-episodes", "1", "--out", str(out), "--log", "tensorboard"]) == 0
     assert "eval/normalized_score" in read_events(out / "tensorboard")
+
+
+def test_tensorboard_clear_errors_with_or_without_it(small_dataset, tmp_path, monkeypatch, capsys):
     with pytest.raises(ValueError, match="log must be one of 'csv', 'tensorboard', got 'wandb'"):
         train("bc", small_dataset, log="wandb", **KWARGS)
     with pytest.raises(ValueError, match="log='tensorboard' writes into the run folder: pass out_dir"):
@@ -81,3 +84,4 @@ def test_tensorboard_cli_and_clear_errors(small_dataset, tmp_path, monkeypatch, 
     err = capsys.readouterr().err.strip()
     assert "needs tensorboard, which is not installed" in err and "pip install 'imitate-data[tensorboard]'" in err
     assert len(err.splitlines()) == 1
+    assert not (tmp_path / "other").exists()  # refused before the run folder is made
