@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import shutil
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol
@@ -90,6 +91,9 @@ def status(comp: Composition, sizes: DatasetSizes) -> list[str]:
     """What stands between ``comp`` and a ready-to-load dataset (empty: ready)."""
     problems = [p for level in (comp.offline_level, "expert")
                 if (p := _source_is_current(comp.task, level, sizes)) is not None]
+    if problems:  # a split copied without its sources: say so, not only that a source is not built
+        problems += [storage.missing_sources_message(sid, missing) for sid in recipe(comp, sizes).split_ids.values()
+                     if storage.exists(sid) and (missing := storage.missing_sources(sid))]
     return problems or splits_status(recipe(comp, sizes), check_sources=False)
 
 
@@ -199,13 +203,23 @@ def build(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = T
             problem = _source_is_current(comp.task, level, sizes)
             if problem is None:
                 continue
-            if storage.exists(source_id(comp.task, level, sizes)):
+            sid = source_id(comp.task, level, sizes)
+            if storage.exists(sid):
                 raise DatasetError(f"{problem}. Re-record it with {rebuild_hint(comp.name, sizes)}.")
-            missing.append(level)
+            linked = [split for split in recipe(comp, sizes).split_ids.values()
+                      if storage.exists(split) and sid in storage.missing_sources(split)]
+            if linked and progress:  # minutes of recording that the user did not ask for: say why
+                from tqdm import tqdm
+
+                tqdm.write(f"{sid} is missing, but {linked[0]} links to its episodes (a split copied without its "
+                           "sources?): re-recording it from the shipped zoo (deterministic, so the split stays "
+                           "valid). Copy the sources with the splits, or use `imitate-data export --format minari`, "
+                           "to skip this.", file=sys.stderr)
+            missing.append((level, "re-record missing source" if linked else "record"))
         if missing:
             with WorkerPool(jobs) if jobs > 1 else contextlib.nullcontext() as pool:
-                for level in missing:
-                    _record_source(comp.task, level, sizes, zoo, progress, pool)
+                for level, verb in missing:
+                    _record_source(comp.task, level, sizes, zoo, progress, pool, verb)
         _compose(comp, sizes, progress)
     return comp
 
@@ -260,7 +274,7 @@ def _provenance(task: str, sizes: DatasetSizes, **extra) -> dict:
 
 
 def _record_source(task: str, level: str, sizes: DatasetSizes, zoo: dict[str, policies.Policy],
-                   progress: bool, pool: WorkerPool | None) -> None:
+                   progress: bool, pool: WorkerPool | None, verb: str = "record") -> None:
     env = gym.make(env_id(task))
     ref = reference_scores(task, sizes, zoo["expert"], progress, pool)
     policy = policies.load_policy(task, "random", env.action_space) if level == "random" else zoo[level]
@@ -268,10 +282,10 @@ def _record_source(task: str, level: str, sizes: DatasetSizes, zoo: dict[str, po
     sid = source_id(task, level, sizes)
     if level == "expert":
         episodes = collect(env, policy, seed, episodes=sizes.expert_source_trajectories(task),
-                           min_steps=sizes.expert_split_steps, progress=progress, desc=f"record {sid}", pool=pool)
+                           min_steps=sizes.expert_split_steps, progress=progress, desc=f"{verb} {sid}", pool=pool)
     else:
         episodes = collect(env, policy, seed, steps=sizes.offline_steps, progress=progress,
-                           desc=f"record {sid}", pool=pool)
+                           desc=f"{verb} {sid}", pool=pool)
     metadata = {
         **_common_metadata(task, sizes, ref),
         "algorithm_name": LEVEL_ALGORITHMS[level],
