@@ -65,7 +65,7 @@ def main() -> None:
 
     parallel = runs("ray")
     start = time.perf_counter()
-    ray.init(include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", include_dashboard=False, log_to_driver=False)  # never a cluster running here
     t_init = time.perf_counter() - start
     cores = int(ray.cluster_resources()["CPU"])
     finished, failed = run_sweep(parallel, progress=False)

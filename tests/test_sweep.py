@@ -35,7 +35,9 @@ VOLATILE = {"wall_time_s", "resumed_from_step", "host", "finished", "git_commit"
 def local_ray(session_env, small_dataset):
     old = {k: os.environ.get(k) for k in session_env}
     os.environ.update(session_env)  # the workers inherit the test's Minari root and zoo
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # A Ray of its own even where a cluster runs on this machine (a sweep in progress): the
+    # workers must inherit this test's environment, and a cluster refuses num_cpus.
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
     for k, v in old.items():
