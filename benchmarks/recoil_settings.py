@@ -181,7 +181,8 @@ def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], co
                          f"{rec['critic_loss'][-1]:.3g} | {max(rec['q_max_abs']):.1f} |")
     lines += ["", "Chosen (`agents.recoil.TASK_SETTINGS`):", "", "```python"]
     lines += [f"{task!r}: {{'temperature': {r['temperature']}, 'layernorm': {r['layernorm']}}},"
-              if r else f"# {task}: no setting passed" for task, r in chosen.items()]
+              if r else f"# {task}: " + ("in progress" if tried[task] and tried[task][-1]["reason"] is None
+                                         else "no setting passed") for task, r in chosen.items()]
     lines += ["```", ""] + [f"![{task}]({task}.png)" for task in tried]
     (RESULTS / "table.md").write_text("\n".join(lines) + "\n")
 
