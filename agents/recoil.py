@@ -49,6 +49,7 @@ def recoil_extraction_weights(w_expert: torch.Tensor, w_offline: torch.Tensor, b
 # results/recoil_settings/. A user's ``--set temperature=...`` still overrides.
 TASK_SETTINGS: dict[str, dict] = {
     "hopper": {"temperature": 2.5, "layernorm": False},
+    "walker2d": {"temperature": 2.5, "layernorm": False},
 }
 
 TEMPERATURES = (2.5, 5.0, 10.0, 20.0)  # the released README's ladder: raise until Q stops diverging
