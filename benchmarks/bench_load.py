@@ -130,6 +130,8 @@ def main() -> None:
     minari_s = statistics.median(with_minari(ds.minari_ids["offline"]) for _ in range(max(1, args.repeats // 2)))
     comp = compose.recipe(ds.composition, sizes)
     copied = [comp.offline_source, comp.expert_source, *ds.minari_ids.values()]
+    if args.scratch:
+        Path(args.scratch).mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=args.scratch) as scratch:
         firsts = [first_load(args.name, sizes, copied, Path(scratch)) for _ in range(max(1, args.repeats // 2))]
     first_s = statistics.median(wall for wall, _ in firsts)
