@@ -137,6 +137,16 @@ def compile_losses(algorithm: Algorithm) -> None:
         setattr(algorithm, method, fused_backward(getattr(algorithm, module), getattr(algorithm, method)))
 
 
+def update_precision(device: str, precision: str) -> contextlib.AbstractContextManager:
+    """The context of one update: bf16 autocast for ``precision="bf16"``, without autocast's
+    weight-cast cache. An update steps a network and may use it again (ReCOIL's V after its
+    step), and the cache would serve the pre-step bf16 weights until the region ends. Compiled
+    losses cast inside their graphs, so their results are the same either way."""
+    if precision != "bf16":
+        return contextlib.nullcontext()
+    return torch.autocast(device.split(":")[0], dtype=torch.bfloat16, cache_enabled=False)
+
+
 def make_config(algorithm: type[Algorithm], options: dict):
     """``algorithm.Config(**options)`` after checking each option's name, type (from the
     annotations) and range (declared next to the field; see ``agents.options``)."""
@@ -314,8 +324,7 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
     logs: dict[str, torch.Tensor] = {}
     bar = tqdm(total=steps, initial=step, desc=f"{name} on {dataset.name}", disable=not progress,
                dynamic_ncols=True)
-    autocast = (torch.autocast(device.split(":")[0], dtype=torch.bfloat16) if precision == "bf16"
-                else contextlib.nullcontext())
+    autocast = update_precision(device, precision)
     while step < steps:
         batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
         with autocast:

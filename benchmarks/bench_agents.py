@@ -30,7 +30,7 @@ import torch
 
 from agents import ALGORITHMS
 from agents.data import prepare, transform
-from agents.loop import compile_losses, make_config
+from agents.loop import compile_losses, make_config, update_precision
 
 
 def small_dataset():
@@ -51,9 +51,37 @@ def ours(algorithm, data, updates: int, generator, autocast: bool = True) -> flo
     start = time.perf_counter()
     for _ in range(updates):
         batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        with update_precision("cpu", "bf16" if autocast else "fp32"):
             algorithm.update(batch)
     return updates / (time.perf_counter() - start)
+
+
+def useful_flops(algorithm, data, generator) -> int:
+    """Matmul FLOPs of one update, forward and backward, counted by ``FlopCounterMode`` from the
+    shapes of the mm/addmm/bmm/baddbmm calls it makes (2 m n k each); pointwise work is not
+    counted. Measured on an eager fp32 update of ``algorithm`` (the counts do not depend on
+    precision or compilation)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
+    with FlopCounterMode(display=False) as counter:
+        algorithm.update(batch)
+    return counter.get_total_flops()
+
+
+def bf16_matmul_rate(seconds: float = 0.3, rows: int = 2048, width: int = 256) -> float:
+    """FLOP/s of a bf16 ``[rows, width] @ [width, width]`` matmul on this thread and core: the
+    AMX rate that the updates' useful work is measured against."""
+    a = torch.randn(rows, width, dtype=torch.bfloat16)
+    b = torch.randn(width, width, dtype=torch.bfloat16)
+    for _ in range(10):
+        a @ b
+    n, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for _ in range(20):
+            a @ b
+        n += 20
+    return 2 * rows * width * width * n / (time.perf_counter() - start)
 
 
 def as_corl(algorithm) -> None:
@@ -149,7 +177,8 @@ def main() -> None:
     elif not args.no_d3rlpy:
         print("d3rlpy is not installed: no peer ratios (pip install 'imitate-data[d3rlpy]' in its own environment, "
               "see README 'Use with other libraries')")
-    print(f"{'algorithm':18s} {'batch':>16s} {'reference/s':>12s} {'ours/s':>8s} {'ratio':>6s}")
+    print(f"{'algorithm':18s} {'batch':>16s} {'reference/s':>12s} {'ours/s':>8s} {'ratio':>6s} "
+          f"{'GFLOP/upd':>9s} {'GFLOP/s':>8s} {'bf16 mm GFLOP/s':>15s} {'of bf16':>7s}")
     for name in args.algorithms:
         cls = ALGORITHMS[name]
         # Discriminator-based methods: time the agent's update, not the pretraining phase.
@@ -163,13 +192,18 @@ def main() -> None:
         compile_losses(algorithm)
         generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
         ours(algorithm, data, 3, generator)  # compilation, not timed
-        ref, fast = [], []
+        flops = useful_flops(reference_algorithm, data, generator)
+        ref, fast, matmul = [], [], []
         for _ in range(args.rounds):
             ref.append(corl_reference(reference_algorithm, expert, offline, args.updates, rng))
             fast.append(ours(algorithm, data, args.updates, generator))
+            matmul.append(bf16_matmul_rate())
         batch = "+".join(f"{v}" for v in algorithm.batch_sizes.values())
-        ratio = statistics.median(f / r for f, r in zip(fast, ref))
-        print(f"{name:18s} {batch:>16s} {statistics.median(ref):12.1f} {statistics.median(fast):8.1f} {ratio:6.2f}x")
+        med = statistics.median
+        ratio = med(f / r for f, r in zip(fast, ref))
+        fraction = med(f * flops / m for f, m in zip(fast, matmul))  # per round: the core's speed cancels
+        print(f"{name:18s} {batch:>16s} {med(ref):12.1f} {med(fast):8.1f} {ratio:6.2f}x "
+              f"{flops / 1e9:9.2f} {med(fast) * flops / 1e9:8.1f} {med(matmul) / 1e9:15.0f} {fraction:6.1%}")
 
 
 if __name__ == "__main__":

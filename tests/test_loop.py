@@ -4,6 +4,7 @@ from __future__ import annotations
 import sys
 
 import pytest
+import torch
 
 from agents import ALGORITHMS, train
 from agents.cli import main as train_cli
@@ -85,3 +86,20 @@ def test_tensorboard_clear_errors_with_or_without_it(small_dataset, tmp_path, mo
     assert "needs tensorboard, which is not installed" in err and "pip install 'imitate-data[tensorboard]'" in err
     assert len(err.splitlines()) == 1
     assert not (tmp_path / "other").exists()  # refused before the run folder is made
+
+
+def test_a_network_stepped_inside_an_update_is_seen_with_its_new_weights_under_bf16():
+    """The update's bf16 context keeps no weight-cast cache: a network used, stepped and used
+    again in one update (ReCOIL's V) computes with its new weights."""
+    from agents.loop import update_precision
+
+    layer, x = torch.nn.Linear(4, 4), torch.randn(2, 4)
+    with update_precision("cpu", "bf16"):
+        before = layer(x)
+        with torch.no_grad():
+            layer.weight.add_(1.0)
+        after = layer(x)
+    assert before.dtype == torch.bfloat16
+    with torch.no_grad():
+        expected = torch.nn.functional.linear(x.bfloat16(), layer.weight.bfloat16(), layer.bias.bfloat16())
+    assert torch.equal(after, expected) and not torch.equal(before, after)
