@@ -48,6 +48,7 @@ def recoil_extraction_weights(w_expert: torch.Tensor, w_offline: torch.Tensor, b
 # runs, never from evaluation returns: benchmarks/recoil_settings.py, evidence in
 # results/recoil_settings/. A user's ``--set temperature=...`` still overrides.
 TASK_SETTINGS: dict[str, dict] = {
+    "ant": {"temperature": 2.5, "layernorm": False},
     "halfcheetah": {"temperature": 5.0, "layernorm": True},
     "hopper": {"temperature": 2.5, "layernorm": False},
     "walker2d": {"temperature": 2.5, "layernorm": False},
