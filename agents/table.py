@@ -47,6 +47,42 @@ def last_three(result: dict, scale: str) -> float:
     return float(np.mean([row[SCALES[scale]] for row in result["evaluations"][-3:]]))
 
 
+PROTOCOL = """Protocol (issue 17). Methods: `recoil` (the Table 1 method, per-task settings of
+`agents.recoil.TASK_SETTINGS` chosen by the divergence rule from critic-only runs, never from
+returns), `smodice`, `oril`, `rce` with the released hyperparameters; reference rows `bc`
+(expert split) and `ivlearn`. 100k gradient steps per run (the released code runs 1M),
+learning-rate schedules spanning the run, an evaluation every 10k steps over 10 episodes and a
+final evaluation over 50 seeded episodes; seeds 0, 1, 2 per cell; bf16 autocast with float32
+value heads (issue 18: scores unchanged against fp32 on hopper). A cell whose mean curve is
+still rising at the last step (last evaluation above the one before by more than the seeds' std
+at the last evaluation) is run to 300k steps for that method and reported at both lengths
+(`extensions` below). Data: this package's Gymnasium v5 datasets from its SAC policy zoo, not
+D4RL's."""
+
+
+def still_rising(group: list[dict]) -> bool:
+    """The protocol's rule for a 300k extension: the seeds' mean at the last periodic evaluation
+    exceeds their mean at the one before by more than their std at the last (the same on either
+    scale: both are affine in the return)."""
+    if len(group[0]["evaluations"]) < 2:
+        return False
+    last = [r["evaluations"][-1]["normalized_score"] for r in group]
+    before = [r["evaluations"][-2]["normalized_score"] for r in group]
+    return float(np.mean(last) - np.mean(before)) > float(np.std(last))
+
+
+def budget(results: list[dict], steps: int) -> list[tuple[str, int, float]]:
+    """Per algorithm: runs at ``steps`` that did not resume, and their median wall time per run
+    in core-hours (one run holds one core)."""
+    rows = []
+    for algorithm in sorted({label(r) for r in results}):
+        walls = [r["wall_time_s"] for r in results if label(r) == algorithm and r["steps"] == steps
+                 and not r.get("resumed_from_step") and r.get("wall_time_s")]
+        if walls:
+            rows.append((algorithm, len(walls), float(np.median(walls)) / 3600))
+    return rows
+
+
 def _mean_std(values: list[float], digits: int = 1) -> str:
     return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
 
@@ -57,9 +93,14 @@ def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datase
     cells: dict[tuple[str, str], list[dict]] = {}
     for result in sorted(results, key=lambda r: r["seed"]):
         cells.setdefault((label(result), result.get("dataset_key", result["dataset"])), []).append(result)
-    paper_algorithms = list(dict.fromkeys(a for a, _ in paper))
-    found = sorted({a for a, _ in cells} - set(paper_algorithms))
-    columns = algorithms or paper_algorithms + found
+    # A column is a label ("recoil (bf16, compiled)"); the paper's number goes with its algorithm,
+    # and a paper algorithm gets a column of its own only while no result of it exists.
+    paper = {(label, dataset): paper[(base, dataset)] for label in {a for a, _ in cells} | {a for a, _ in paper}
+             for base in [label.split(" (")[0]] for dataset in {d for _, d in paper} if (base, dataset) in paper}
+    found = sorted({a for a, _ in cells})
+    paper_algorithms = list(dict.fromkeys(a for a, _ in paper_scores()[0]))
+    columns = algorithms or ([a for a in paper_algorithms if not any(f.split(" (")[0] == a for f in found)]
+                             + sorted(found, key=lambda f: (f.split(" (")[0] not in paper_algorithms, f)))
     rows = datasets or list_datasets() + sorted({d for _, d in cells} - set(list_datasets()))
     return cells, columns, rows, paper
 
@@ -71,7 +112,7 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
     used = [r for group in cells.values() for r in group]
     finals = sorted({r["final_episodes"] for r in used})
     protocol = sorted({(r["eval_every"], r["eval_episodes"]) for r in used})
-    lines = [f"# Results at {steps} gradient steps", ""]
+    lines = [f"# Results at {steps} gradient steps", "", PROTOCOL, ""]
     if command:
         lines += [f"`{command}`", ""]
     lines += [
@@ -109,6 +150,15 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
                          f"| {_mean_std([final_score(r, 'ours') for r in group])} | {seeds} "
                          f"| {_mean_std([last_three(r, 'd4rl') for r in group])} "
                          f"| {_mean_std([last_three(r, 'ours') for r in group])} | {p} |")
+    lines += ["", "## Budget", "",
+              "Median wall time of a run that did not resume, on the machine that made it (see each JSON's "
+              "`host`), and what the 36 runs of a method (12 cells x 3 seeds) cost at that rate.", "",
+              "| algorithm | runs timed | core-hours per run | core-hours for 36 runs |", "|---|---|---|---|"]
+    lines += [f"| {a} | {n} | {hours:.2f} | {36 * hours:.0f} |" for a, n, hours in budget(used, steps)]
+    rising = [(a, d) for (a, d), group in sorted(cells.items()) if a in columns and d in rows and still_rising(group)]
+    lines += ["", "## Extensions", "",
+              "Cells still rising at the last step by the protocol's rule (run to 300k steps for that method):", ""]
+    lines += [f"- {d}, {a}" for a, d in rising] or ["- none"]
     return "\n".join(lines) + "\n"
 
 
