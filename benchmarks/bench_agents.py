@@ -9,6 +9,24 @@ float32, torch's default Adam), same networks, same update code and batch.
 Where d3rlpy is installed it first times d3rlpy's BC and TD3PlusBC beside ours (``bc``, and
 ``oril``, whose core is TD3+BC) on the same split and batch size (``d3rlpy_peers``).
 
+The last four columns: the update's useful matmul FLOPs (``FlopCounterMode``, forward and
+backward, from the layer shapes), the rate ours achieves on them, a bf16 ``[2048, 256] @ [256,
+256]`` matmul measured in the same rounds on the same core, and the fraction of that rate.
+
+What dominates (``torch.profiler``, 10 compiled bf16 recoil updates on hopper, one core, the
+other busy; per-op self time): the matmul kernels, about half of the update (baddbmm 16%, mm
+12%, addmm 12%, bmm 9%), run at about 130 GFLOP/s on 3.9 GFLOP while a plain bf16 matmul does
+550-700 at the same moment; inductor's pointwise kernels about 25%; casts (``aten::copy_``)
+6%; the three Adam steps 6%; dynamo guards and AOT wrappers 5%. The matmuls are slow for their
+shapes, measured one by one: the input layers have K = obs + act (14 on hopper) and run at 65-80
+GFLOP/s; the twin critics' float32 N = 1 head through ``baddbmm`` takes about 1.4 ms per call
+against about 0.1 ms per member through ``addmm``; ``baddbmm``'s bias costs 1.4x a ``bmm``; and
+the ensemble's weight gradient (``bmm`` on a transposed input) runs at half a plain matmul's
+rate. Tried and reverted (quiet core): one compiled graph per loss with its backward
+(``fused_backward``) 0.92x; the narrow float32 heads as product-and-sum 1.00x; float32 input
+layers 0.33x. No change that alters the updates' numbers was kept once the Table 1 campaign
+started (its runs resume from checkpoints and must stay one curve).
+
 Measured on a small hopper-random+expert variant built from a throwaway zoo in a temporary
 Minari root (the data's content does not change the cost of an update). Interleaved rounds
 (reference, then ours); the rates are medians over rounds and the ratio is the median of the
