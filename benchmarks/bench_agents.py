@@ -24,7 +24,8 @@ against about 0.1 ms per member through ``addmm``; ``baddbmm``'s bias costs 1.4x
 the ensemble's weight gradient (``bmm`` on a transposed input) runs at half a plain matmul's
 rate. Tried and reverted (quiet core): one compiled graph per loss with its backward
 (``fused_backward``) 0.92x; the narrow float32 heads as product-and-sum 1.00x; float32 input
-layers 0.33x. No change that alters the updates' numbers was kept once the Table 1 campaign
+layers 0.33x; the twin head as ``addmm`` per member 0.97x (compiled, 7 interleaved rounds in one
+process against the current code). No change that alters the updates' numbers was kept once the Table 1 campaign
 started (its runs resume from checkpoints and must stay one curve).
 
 Measured on a small hopper-random+expert variant built from a throwaway zoo in a temporary
