@@ -1,0 +1,43 @@
+"""The Table 1 writer's protocol rules, on synthetic result records (no training)."""
+from __future__ import annotations
+
+import pytest
+
+from agents.table import budget, markdown, still_rising
+
+
+def result(seed: int, curve: list[float], wall: float = 3600.0, resumed: int | None = None,
+           algorithm: str = "recoil", dataset: str = "hopper-random+expert") -> dict:
+    evaluations = [{"step": 10_000 * (k + 1), "normalized_score": score, "d4rl_normalized_score": score}
+                   for k, score in enumerate(curve)]
+    return {"algorithm": algorithm, "dataset": dataset, "seed": seed, "steps": 10_000 * len(curve),
+            "precision": "bf16", "compile": True, "eval_every": 10_000, "eval_episodes": 10,
+            "final_episodes": 50, "evaluations": evaluations, "last_evaluation": evaluations[-1],
+            "final_evaluation": evaluations[-1], "wall_time_s": wall, "resumed_from_step": resumed}
+
+
+def test_a_cell_rising_by_more_than_the_seeds_std_is_extended():
+    rising = [result(s, [10, 20, 30 + s]) for s in range(3)]  # +10.0 against a std of 0.8
+    assert still_rising(rising)
+
+
+@pytest.mark.parametrize("last", [[30, 10, 20], [20, 20, 20.5]])
+def test_a_flat_or_noisy_cell_is_not_extended(last):
+    # mean up 0 against std 8.2; mean up 0.17 against std 0.24
+    group = [result(s, [5, 20, score]) for s, score in enumerate(last)]
+    assert not still_rising(group)
+
+
+def test_budget_times_only_runs_that_did_not_resume():
+    runs = [result(0, [1, 2], wall=1800), result(1, [1, 2], wall=3600), result(2, [1, 2], wall=60, resumed=10_000)]
+    assert budget(runs, 20_000) == [("recoil (bf16, compiled)", 2, pytest.approx(0.75))]
+
+
+def test_the_table_lists_the_extensions_and_pairs_the_paper_with_our_label():
+    runs = [result(s, [10, 20, 30 + s]) for s in range(3)]
+    md = markdown(runs, 30_000, datasets=["hopper-random+expert"])
+    assert md.index("Protocol (issue 17)") < md.index("## Final score")
+    assert "- hopper-random+expert, recoil (bf16, compiled)" in md
+    # the paper's ReCOIL goes with our recoil column, which takes the paper algorithm's place
+    assert "31.0 ± 0.8 (n=3) [95.04 ± 4.48]" in md
+    assert "| recoil |" not in md.split("## Final score")[1].split("\n")[2]
