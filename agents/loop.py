@@ -261,7 +261,7 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
     ``<out_dir>/tensorboard/`` (extra ``tensorboard``); ``log.csv`` and ``curve.png`` are written
     either way."""
     from agents import ALGORITHMS
-    from imitate_data.storage import atomic_torch_save
+    from imitate_data import atomic_torch_save
 
     if name not in ALGORITHMS:
         close = difflib.get_close_matches(name, ALGORITHMS, n=3, cutoff=0.4)

@@ -30,8 +30,7 @@ from agents.data import prepare
 from agents.loop import compile_losses
 from agents.recoil import TEMPERATURES, ReCOIL, critic_diverged
 from agents.sweep import write_json
-from imitate_data import load_dataset
-from imitate_data.storage import atomic_torch_save
+from imitate_data import atomic_torch_save, load_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results" / "recoil_settings"

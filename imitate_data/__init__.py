@@ -4,11 +4,19 @@
     ds = load_dataset("hopper-random+expert")   # offline mixture + 1000 expert transitions
     env = ds.make_env()
     ds.normalize_score(episode_return)           # 0 = random policy, 100 = expert
+
+Besides the data, the face also holds what the learners in ``agents`` share with the zoo's
+trainer: the network pieces and the Gaussian policy density (``nn``), the evaluation routine
+(``episode_returns``) and the atomic writes of run folders (``files``).
 """
+from imitate_data.collect import episode_returns
 from imitate_data.dataset import ImitationDataset, build_dataset, load_dataset
+from imitate_data.errors import DatasetError
+from imitate_data.files import atomic_file, atomic_torch_save, atomic_write_text, check_folder
 from imitate_data.importers import EnvironmentUnavailable, robotics_datasets
+from imitate_data.nn import (LOG_STD_MAX, LOG_STD_MIN, FP32Linear, TwinQ, gaussian_log_density, orthogonal_init,
+                             tanh_log_det)
 from imitate_data.registry import DatasetSizes, list_datasets
-from imitate_data.storage import DatasetError
 from imitate_data.transitions import BATCH_KEYS, TorchTransitions, Transitions
 from imitate_data.wrappers import AbsorbingState, NormalizedScore, StandardizeObservation, add_absorbing_state
 
@@ -16,4 +24,7 @@ __all__ = [
     "BATCH_KEYS", "AbsorbingState", "DatasetError", "DatasetSizes", "EnvironmentUnavailable", "ImitationDataset", "NormalizedScore",
     "StandardizeObservation", "TorchTransitions", "Transitions", "add_absorbing_state", "build_dataset",
     "list_datasets", "load_dataset", "robotics_datasets",
+    # shared with agents (see above)
+    "FP32Linear", "LOG_STD_MAX", "LOG_STD_MIN", "TwinQ", "atomic_file", "atomic_torch_save", "atomic_write_text",
+    "check_folder", "episode_returns", "gaussian_log_density", "orthogonal_init", "tanh_log_det",
 ]

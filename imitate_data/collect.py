@@ -17,7 +17,6 @@ import signal
 import zlib
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Iterator
 
 import gymnasium as gym
@@ -25,27 +24,11 @@ from gymnasium.envs.registration import EnvSpec
 import numpy as np
 from tqdm import tqdm
 
+from imitate_data.episode import Episode
+from imitate_data.registry import MAX_EPISODE_STEPS
+
 if TYPE_CHECKING:
     from imitate_data.policies import Policy
-
-
-@dataclass
-class Episode:
-    """One trajectory in Minari's layout: ``observations`` has T + 1 rows, the rest T."""
-
-    observations: np.ndarray  # float32 [T + 1, obs_dim]
-    actions: np.ndarray  # float32 [T, act_dim]
-    rewards: np.ndarray  # float32 [T]
-    terminations: np.ndarray  # bool [T]
-    truncations: np.ndarray  # bool [T]
-    seed: int
-
-    def __len__(self) -> int:
-        return len(self.rewards)
-
-    @property
-    def episode_return(self) -> float:
-        return float(self.rewards.sum(dtype=np.float64))
 
 
 def base_seed(*parts: object) -> int:
@@ -61,7 +44,7 @@ class _Scratch:
     """One episode's worth of buffers, reused across episodes (finished ones are copied out)."""
 
     def __init__(self, env: gym.Env):
-        self.limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 1000
+        self.limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else MAX_EPISODE_STEPS
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
         self.observations = np.empty((self.limit + 1, obs_dim), np.float32)
         self.actions = np.empty((self.limit, act_dim), np.float32)
@@ -226,3 +209,19 @@ def mean_return(env: gym.Env, policy: Policy, base: int, episodes: int, progress
     returns = [e.episode_return for e in collect(env, policy, base, episodes=episodes,
                                                   progress=progress, desc=desc, pool=pool)]
     return float(np.mean(returns))
+
+
+def episode_returns(env: gym.Env, act: Callable[[np.ndarray], np.ndarray], episodes: int,
+                    seed_base: int) -> np.ndarray:
+    """Undiscounted returns of ``act`` (observation -> action) over ``episodes`` episodes reset
+    with seeds ``seed_base + k``: the evaluation of the zoo's SAC trainer and of every agent.
+    Unlike ``collect`` nothing is recorded, and any noise is the caller's (``act`` draws it)."""
+    returns = np.zeros(episodes)
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed_base + k)
+        done = False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(act(obs))
+            returns[k] += reward
+            done = terminated or truncated
+    return returns

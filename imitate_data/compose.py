@@ -188,16 +188,14 @@ def build(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = T
     WorkerPool.check_jobs(jobs)
     comp = parse_name(name)
     folder = task_folder(comp.task, sizes)
-    with storage.file_lock(folder / ".lock"):
-        storage.clear_stale_staging(folder)  # also the caches' .tmp-transitions-* of every split of the task
+    with storage.building(folder):  # also clears the caches' .tmp-transitions-* of every split of the task
         needed = ["expert"] + (["medium"] if comp.offline_level == "medium" else [])
         zoo = {level: policies.load_policy(comp.task, level) for level in needed}  # fails at once
         if force:
             for sid in [comp.split_id(s, sizes) for s in ("offline", "expert")] + list(comp.source_ids(sizes).values()):
                 shutil.rmtree(storage.dataset_path(sid), ignore_errors=True)
         if status(comp, sizes):  # something to write: is there room for it? (before hours of recording)
-            storage.check_folder(folder, "the Minari root folder", bytes_needed(comp, sizes),
-                                 f"Point {storage.ROOT_ENV} at a folder with more room (now {storage.minari_root()}).")
+            storage.check_room(folder, bytes_needed(comp, sizes))
         missing = []
         for level in (comp.offline_level, "expert"):
             problem = _source_is_current(comp.task, level, sizes)

@@ -2,18 +2,16 @@
 Minari dataset per split."""
 from __future__ import annotations
 
-import glob
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from imitate_data import importers, storage
-from imitate_data.collect import Episode
+from imitate_data import storage
 from imitate_data.dataset import ImitationDataset
+from imitate_data.episode import Episode
+from imitate_data.files import atomic_file, check_folder, clear_stale_files
 from imitate_data.registry import VERSION
 
 # Keys Minari and storage.write_minari_dataset fill in themselves for the new dataset.
@@ -30,28 +28,20 @@ def export_d4rl(dataset: ImitationDataset, out_dir: Path) -> list[Path]:
     ``Transitions.d4rl_timeouts``); the Minari splits keep Gymnasium's flags as recorded."""
     splits = (("offline", dataset.offline), ("expert", dataset.expert))
     need = sum(_d4rl_bytes(t) for _, t in splits)
-    out_dir = storage.check_folder(Path(out_dir).expanduser(), "the export folder", need)
+    out_dir = check_folder(Path(out_dir).expanduser(), "the export folder", need)
     written = []
     for split, transitions in splits:
         path = out_dir / f"{dataset.name}-{split}.hdf5"
-        for stale in out_dir.glob(f".{glob.escape(path.name)}.*.tmp"):  # left by a killed export
-            stale.unlink(missing_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=out_dir)
-        os.close(fd)
-        try:
-            with storage.writing(path, "the export"), h5py.File(tmp, "w") as f:
-                for key in ("observations", "actions", "next_observations", "rewards", "terminals"):
-                    f.create_dataset(key, data=np.asarray(getattr(transitions, key)))
-                f.create_dataset("timeouts", data=transitions.d4rl_timeouts())  # terminal wins, as in D4RL
-                f.create_dataset("infos/is_expert", data=np.asarray(transitions.is_expert))
-                f.attrs["imitate_data_metadata"] = json.dumps(
-                    {k: v for k, v in dataset.metadata.items() if k not in ("observation_space", "action_space")},
-                    default=list)
-                f.attrs["minari_id"] = dataset.minari_ids[split]
-            os.chmod(tmp, storage.file_mode())  # mkstemp creates 0600: give the file what the umask says
-            os.replace(tmp, path)
-        finally:
-            Path(tmp).unlink(missing_ok=True)
+        clear_stale_files(path)  # left by a killed export
+        with atomic_file(path, "the export") as tmp, h5py.File(tmp, "w") as f:
+            for key in ("observations", "actions", "next_observations", "rewards", "terminals"):
+                f.create_dataset(key, data=np.asarray(getattr(transitions, key)))
+            f.create_dataset("timeouts", data=transitions.d4rl_timeouts())  # terminal wins, as in D4RL
+            f.create_dataset("infos/is_expert", data=np.asarray(transitions.is_expert))
+            f.attrs["imitate_data_metadata"] = json.dumps(
+                {k: v for k, v in dataset.metadata.items() if k not in ("observation_space", "action_space")},
+                default=list)
+            f.attrs["minari_id"] = dataset.minari_ids[split]
         written.append(path)
     return written
 
@@ -84,9 +74,9 @@ def export_minari(dataset: ImitationDataset, prefix: str | None = None, root: Pa
         except ValueError as e:
             raise ValueError(f"prefix {prefix!r} gives {e}") from None
     if root is not None:
-        storage.check_folder(Path(root).expanduser(), "the Minari root to export to")
+        root = check_folder(Path(root).expanduser(), "the Minari root to export to")
     for split, sid in dataset.minari_ids.items():
-        spaces = importers.spaces_of(sid)
+        spaces = storage.spaces_of(sid)
         metadata = {k: v for k, v in storage.read_metadata(sid).items() if k not in _MINARI_MANAGED}
         for key in ("author", "author_email"):  # Minari stores sets, which JSON gives back as lists
             if isinstance(metadata.get(key), (list, tuple)):
@@ -98,6 +88,5 @@ def export_minari(dataset: ImitationDataset, prefix: str | None = None, root: Pa
                 episode = groups[i]
                 episodes.append(Episode(**storage.read_episode(episode), seed=int(episode.attrs["seed"])))
                 sources.append(str(episode.attrs["source"]))
-        with storage.minari_env(root):
-            storage.write_minari_dataset(ids[split], spaces, metadata, episodes=episodes, sources=sources)
+        storage.write_minari_dataset(ids[split], spaces, metadata, episodes=episodes, sources=sources, root=root)
     return [ids[split] for split in dataset.minari_ids]

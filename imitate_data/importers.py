@@ -710,14 +710,12 @@ def _score_metadata(p: _Plan, ref: tuple[float, float]) -> dict:
 
 def build(p: _Plan, progress: bool = True) -> None:
     """Import whichever input is missing or changed, then compose the splits and caches."""
-    with storage.file_lock(p.folder / ".lock"):
-        storage.clear_stale_staging(p.folder)  # also the caches' .tmp-transitions-* of every split of the task
+    with storage.building(p.folder):  # also clears the caches' .tmp-transitions-* of every split of the task
         _check_same_dims(p)
         stale = [level for level in p.inputs if _source_problem(p, level) is not None]
         # Room for the imported sources and the caches: about three times the inputs (an upper bound).
         need = 3 * sum(path.stat().st_size for level in stale for path in p.inputs[level].files) + (1 << 20)
-        storage.check_folder(p.folder, "the Minari root folder", need,
-                             f"Point {storage.ROOT_ENV} at a folder with more room (now {storage.minari_root()}).")
+        storage.check_room(p.folder, need)
         loaded = {level: _read(p, level) for level in stale}
         expert_id = p.source_ids[p.expert_level]
         if p.expert_level in loaded:

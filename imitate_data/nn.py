@@ -1,10 +1,30 @@
-"""Network pieces shared by the zoo's SAC trainer and by ``agents`` (which imports them from here)."""
+"""Network pieces shared by the zoo's SAC trainer and by ``agents`` (public: ``agents`` imports
+them from ``imitate_data``), and the Gaussian policy density both use."""
 from __future__ import annotations
 
 import math
 
 import torch
 from torch import nn
+
+# Bounds of the log standard deviation of every Gaussian policy here (the zoo's actors, the
+# agents' policies): std in [e^-5, e^2], as SAC's and IQL's code clamp it.
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+_LOG_2 = math.log(2.0)
+
+
+def gaussian_log_density(z: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """Per-dimension ``log N(x; mean, std)`` at the standardised residual ``z = (x - mean) / std``:
+    ``-z^2 / 2 - log std - log(2 pi) / 2``. The caller forms ``z`` (by dividing by ``std`` or
+    multiplying by ``exp(-log_std)``), so that each policy keeps the rounding its runs were made with."""
+    return -0.5 * z.pow(2) - log_std - _HALF_LOG_2PI
+
+
+def tanh_log_det(pre_tanh: torch.Tensor) -> torch.Tensor:
+    """``log(1 - tanh(u)^2)``, the log-Jacobian of ``a = tanh(u)`` per dimension, written stably
+    as ``2 (log 2 - u - softplus(-2u))`` (subtract it from the density of ``u``)."""
+    return 2.0 * (_LOG_2 - pre_tanh - nn.functional.softplus(-2.0 * pre_tanh))
 
 
 class FP32Linear(nn.Linear):

@@ -16,9 +16,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from imitate_data.storage import sha256_file
+from imitate_data.files import sha256_file
+from imitate_data.nn import LOG_STD_MAX, LOG_STD_MIN, gaussian_log_density, tanh_log_det
 
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 SHIPPED_ZOO = Path(__file__).resolve().parent / "zoo"
 
 
@@ -68,11 +68,7 @@ class TanhGaussianActor(nn.Module):
         std = log_std.exp()
         pre_tanh = mean + std * torch.randn_like(mean)
         action = torch.tanh(pre_tanh)
-        log_prob = (
-            -0.5 * ((pre_tanh - mean) / std) ** 2 - log_std - 0.5 * np.log(2 * np.pi)
-            # log(1 - tanh(u)^2), written stably as 2 (log 2 - u - softplus(-2u)).
-            - 2.0 * (np.log(2.0) - pre_tanh - nn.functional.softplus(-2.0 * pre_tanh))
-        ).sum(-1)
+        log_prob = (gaussian_log_density((pre_tanh - mean) / std, log_std) - tanh_log_det(pre_tanh)).sum(-1)
         return action, log_prob
 
     @torch.no_grad()

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 NAMESPACE = "imitate"
 VERSION = 0
+# The time limit of every task's v5 environment: what an expert episode takes at most (disk
+# estimates) and the buffers of a rollout in an environment that declares none.
 MAX_EPISODE_STEPS = 1000
 
 # Gymnasium MuJoCo v5 environments, default kwargs (Ant keeps its 105-dim observation).
@@ -169,7 +171,6 @@ COMPOSITIONS: dict[str, Composition] = {
     for c in (Composition(task, "random", "expert"), Composition(task, "medium", "expert"),
               Composition(task, "random", "few-expert"))
 }
-SPLITS = ("offline", "expert")
 
 
 def list_datasets() -> list[str]:

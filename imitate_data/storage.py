@@ -1,4 +1,5 @@
-"""Files on disk: Minari datasets, the transition cache, atomic writes, locks and checksums.
+"""Minari datasets and their transition caches under a Minari root: ids to paths, reads,
+writes, integrity.
 
 Every dataset is a real Minari 0.5 dataset (``<root>/<id>/data/{metadata.json,
 main_data.hdf5}``). Source datasets hold their episodes; the splits of a composition hold
@@ -6,134 +7,43 @@ HDF5 external links to the source episodes they contain, so the 1M random transi
 stored once however many compositions use them, and ``minari.load_dataset`` still reads each
 split as an ordinary dataset.
 
-Everything is written into a hidden sibling folder (Minari ignores names starting with '.')
-and renamed into place, so an interrupted write never leaves anything that loads. A
-per-task file lock serialises builders.
+Every function that maps a dataset id to files takes the root explicitly (``root=None``: the
+current one, ``minari_root()``), so that nothing here needs ``$MINARI_DATASETS_PATH`` changed to
+write elsewhere. Writes go through ``files`` (staged and renamed into place; a per-task lock
+serialises builders).
 
 Integrity: each episode carries the sha256 of its arrays as an HDF5 attribute, and the
-dataset's ``content_sha256`` is the sha256 of its episode digests in order. A composition's
-checksum is thus computed from its sources without reading their data, and ``verify``
-recomputes every digest from the bytes.
+dataset's ``content_sha256`` is the sha256 of its episode digests in order (``episode``). A
+composition's checksum is thus computed from its sources without reading their data, and
+``verify`` recomputes every digest from the bytes.
 """
 from __future__ import annotations
 
 import contextlib
-import errno
-import fcntl
 import hashlib
 import json
 import math
 import os
 import re
-import shutil
-import tempfile
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Protocol
 
 import gymnasium as gym
 import h5py
 import numpy as np
-import torch
+from gymnasium.envs.registration import EnvSpec
 
-from imitate_data.collect import Episode
+from imitate_data.episode import EPISODE_KEYS, Episode, content_digest, episode_digest
+from imitate_data.errors import DatasetError
+from imitate_data.files import (atomic_write_text, check_folder, clear_stale_staging, file_lock, sha256_file,
+                                staging_dir, writing)
 from imitate_data.hdf5_direct import EpisodeReader, Unsupported
+from imitate_data.packed import FLOAT_KEYS, split_rows
 
 CACHE_DIR = "transitions"
 CACHE_FORMAT = 2
-EPISODE_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
-# The float fields of a transition share one row-major block (one gather fetches a whole
-# transition: a random 256-batch costs 28 us instead of 67 us on 1.1M transitions here).
-PACKED_KEYS = ("observations", "actions", "next_observations", "rewards")
 CACHE_FILES = ("transitions", "terminals", "timeouts", "is_expert", "episode_starts", "initial_observations")
-
-
-class DatasetError(RuntimeError):
-    """A dataset on disk is missing, corrupt, truncated or of another version."""
-
-
-class StorageError(DatasetError):
-    """A folder cannot be written: read-only, not a folder, or without the free space needed."""
-
-
-_NOT_WRITABLE = {errno.EROFS: "the file system is read-only", errno.EACCES: "permission denied",
-                 errno.EPERM: "operation not permitted"}
-
-
-def storage_error(path: Path, e: OSError, what: str = "", fix: str = "") -> StorageError:
-    """An OSError met while writing ``path`` as one message naming the path and what is needed."""
-    what = f"{what} " if what else ""
-    if e.errno == errno.ENOSPC or e.errno == getattr(errno, "EDQUOT", -1):
-        need = "free space on that disk (or a quota raise)"
-    elif e.errno in _NOT_WRITABLE:
-        need = f"write access ({_NOT_WRITABLE[e.errno]})"
-    elif e.errno in (errno.ENOTDIR, errno.EEXIST):
-        need = "a folder there, but a file is in the way"
-    else:
-        need = f"a writable folder ({e.strerror or e})"
-    return StorageError(f"Cannot write {what}{path}: it needs {need}.{' ' + fix if fix else ''}")
-
-
-@contextlib.contextmanager
-def writing(path: Path, what: str = "", fix: str = "") -> Iterator[None]:
-    """Turn the OSErrors of a write under ``path`` (full disk, read-only, not a folder) into a ``StorageError``."""
-    try:
-        yield
-    except StorageError:
-        raise
-    except OSError as e:
-        if e.errno is None:
-            raise
-        raise storage_error(Path(getattr(e, "filename", None) or path), e, what, fix) from e
-
-
-def file_mode() -> int:
-    """The mode the umask gives a new file (0o666 & ~umask): what ``open`` would create."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def check_folder(path: Path, what: str, need_bytes: int = 0, fix: str = "") -> Path:
-    """Create ``path`` if needed and check that it is a writable folder with ``need_bytes`` free;
-    else a ``StorageError`` naming the path and what is needed."""
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise StorageError(f"{what} {path} is a file, not a folder: name a folder (it is created if missing)."
-                           + (f" {fix}" if fix else ""))
-    with writing(path, what, fix):
-        path.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=path)
-        os.close(fd)
-        os.unlink(probe)
-    if need_bytes:
-        free = shutil.disk_usage(path).free
-        if free < need_bytes:
-            raise StorageError(f"{what} {path} has {free / 1e6:,.1f} MB free, but this needs about "
-                               f"{need_bytes / 1e6:,.1f} MB: free space there, or write elsewhere."
-                               + (f" {fix}" if fix else ""))
-    return path
-
-
-def atomic_torch_save(obj, path: Path) -> None:
-    """``torch.save`` to a temporary file in the same folder, fsync, then rename over ``path``
-    (the file gets the mode the umask gives new files)."""
-    path = Path(path)
-    with writing(path):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(obj, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.chmod(tmp, file_mode())  # not mkstemp's 0600: shipped checkpoints are read by other users
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-
 
 ROOT_ENV = "MINARI_DATASETS_PATH"
 _RESOLVED_ROOTS: dict[str, Path] = {}
@@ -155,11 +65,15 @@ def minari_root() -> Path:
     return _RESOLVED_ROOTS[raw]
 
 
+def _root(root: Path | None) -> Path:
+    return minari_root() if root is None else Path(os.path.abspath(os.path.expanduser(root)))
+
+
 @contextlib.contextmanager
 def minari_env(root: Path | None = None) -> Iterator[Path]:
     """``$MINARI_DATASETS_PATH`` set to ``root`` (default: ``minari_root()``, absolute) while Minari's own
     functions run, which read the variable themselves (an empty or relative value breaks them)."""
-    root = Path(os.path.abspath(os.path.expanduser(root))) if root is not None else minari_root()
+    root = _root(root)
     old = os.environ.get(ROOT_ENV)
     os.environ[ROOT_ENV] = str(root)
     try:
@@ -185,66 +99,27 @@ def check_dataset_id(dataset_id: object) -> str:
     return dataset_id
 
 
-def dataset_path(dataset_id: str) -> Path:
-    return minari_root() / check_dataset_id(dataset_id)
+def dataset_path(dataset_id: str, root: Path | None = None) -> Path:
+    return _root(root) / check_dataset_id(dataset_id)
 
 
-def exists(dataset_id: str) -> bool:
-    return (dataset_path(dataset_id) / "data" / "metadata.json").exists()
-
-
-@contextlib.contextmanager
-def file_lock(path: Path) -> Iterator[None]:
-    """An exclusive ``flock`` on ``path``: the second builder waits, then finds the work done."""
-    with writing(path.parent, "the lock of", f"Point {ROOT_ENV} at a writable folder (now {minari_root()})."):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        handle = open(path, "a")
-    with handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+def exists(dataset_id: str, root: Path | None = None) -> bool:
+    return (dataset_path(dataset_id, root) / "data" / "metadata.json").exists()
 
 
 @contextlib.contextmanager
-def staging_dir(final: Path) -> Iterator[Path]:
-    """A hidden sibling of ``final`` to write into; renamed onto ``final`` on success and
-    removed on any failure (a kill leaves only a hidden folder, cleared by the next build)."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.parent / f".tmp-{final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
-        yield tmp
-        if final.exists():
-            shutil.rmtree(final)
-        os.rename(tmp, final)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+def building(folder: Path) -> Iterator[None]:
+    """Hold the lock of a task's folder under the root (every build of that task takes it) and
+    clear what killed builds left there: datasets' and caches' staging folders."""
+    with file_lock(folder / ".lock", f"Point {ROOT_ENV} at a writable folder (now {minari_root()})."):
+        clear_stale_staging(folder)
+        yield
 
 
-def clear_stale_staging(folder: Path) -> None:
-    """Remove the staging folders left by killed builds anywhere under ``folder`` (datasets and
-    the transition caches inside them; call while holding the lock that covers ``folder``)."""
-    for parent, dirs, _ in os.walk(folder):
-        for name in [d for d in dirs if d.startswith(".tmp-")]:
-            shutil.rmtree(Path(parent) / name, ignore_errors=True)
-            dirs.remove(name)
-
-
-def episode_digest(observations, actions, rewards, terminations, truncations) -> str:
-    digest = hashlib.sha256()
-    for array, dtype in ((observations, np.float32), (actions, np.float32), (rewards, np.float32),
-                         (terminations, np.bool_), (truncations, np.bool_)):
-        array = np.ascontiguousarray(array, dtype=dtype)
-        digest.update(str(array.shape).encode())
-        digest.update(memoryview(array))  # no copy
-    return digest.hexdigest()
-
-
-def content_digest(episode_digests: list[str]) -> str:
-    return hashlib.sha256("\n".join(episode_digests).encode()).hexdigest()
+def check_room(folder: Path, need_bytes: int) -> None:
+    """A build that writes about ``need_bytes`` into ``folder`` checks this before it starts."""
+    check_folder(folder, "the Minari root folder", need_bytes,
+                 f"Point {ROOT_ENV} at a folder with more room (now {minari_root()}).")
 
 
 @dataclass(frozen=True)
@@ -257,6 +132,38 @@ class EpisodeLink:
     sha256: str
 
 
+class EnvLike(Protocol):
+    """What writing a Minari dataset needs of an environment: a ``gym.Env``, or ``EnvSpaces``."""
+
+    observation_space: gym.Space
+    action_space: gym.Space
+    spec: EnvSpec | None
+
+
+@dataclass(frozen=True)
+class EnvSpaces:
+    """The spaces and spec of an environment without making it: the Adroit environments need
+    gymnasium-robotics and FrankaKitchen-v1 cannot be made at all with current mujoco, yet their
+    data must still import."""
+
+    observation_space: gym.Space
+    action_space: gym.Space
+    spec: EnvSpec | None
+
+
+def spaces_of(dataset_id: str, root: Path | None = None) -> EnvSpaces:
+    """The spaces and environment spec recorded in a Minari dataset's metadata."""
+    from minari.serialization import deserialize_space
+
+    meta = read_metadata(dataset_id, root)
+    try:  # parsing imports nothing: the spec is only ever made through envs.make_env
+        spec = EnvSpec.from_json(meta["env_spec"]) if "env_spec" in meta else None
+        return EnvSpaces(deserialize_space(meta["observation_space"]), deserialize_space(meta["action_space"]), spec)
+    except Exception as e:  # noqa: BLE001 - json, EnvSpec and Minari's deserialisers raise several kinds
+        raise DatasetError(f"{dataset_id}: the spaces or env_spec in its metadata.json cannot be read "
+                           f"({type(e).__name__}: {e}).") from None
+
+
 def stored_space(space: gym.Space) -> gym.Space:
     """``space`` as the data is stored: a floating ``Box`` becomes float32, the dtype of every
     observation and action written here (MuJoCo declares float64 observations)."""
@@ -265,38 +172,38 @@ def stored_space(space: gym.Space) -> gym.Space:
     return space
 
 
-def missing_sources(dataset_id: str) -> list[str]:
+def missing_sources(dataset_id: str, root: Path | None = None) -> list[str]:
     """The sources whose episodes split ``dataset_id`` links to and that are not in this Minari
     root (a split folder copied without them); empty for datasets that hold their own episodes."""
     try:
-        recorded = read_metadata(dataset_id).get("imitate_data", {})
+        recorded = read_metadata(dataset_id, root).get("imitate_data", {})
     except DatasetError:  # a damaged metadata.json is reported where it is read for the data
         return []
     if recorded.get("split") != "offline":  # the expert split holds copies of its episodes
         return []
     sources = recorded.get("sources") or {}
-    return [sid for sid in sources if not (dataset_path(sid) / "data" / "main_data.hdf5").is_file()]
+    return [sid for sid in sources if not (dataset_path(sid, root) / "data" / "main_data.hdf5").is_file()]
 
 
-def missing_sources_message(dataset_id: str, missing: list[str]) -> str:
+def missing_sources_message(dataset_id: str, missing: list[str], root: Path | None = None) -> str:
     """What to do about ``missing_sources``: copy them too, or export a standalone copy."""
-    name = read_metadata(dataset_id).get("imitate_data", {}).get("composition", "NAME")
-    folders = ", ".join(str(dataset_path(sid)) for sid in missing)
+    name = read_metadata(dataset_id, root).get("imitate_data", {}).get("composition", "NAME")
+    folders = ", ".join(str(dataset_path(sid, root)) for sid in missing)
     return (f"{dataset_id} links to the episodes of {', '.join(missing)}, which {'is' if len(missing) == 1 else 'are'} "
-            f"not in the Minari root {minari_root()} (a split holds links to its sources, not their data). Copy the "
+            f"not in the Minari root {_root(root)} (a split holds links to its sources, not their data). Copy the "
             f"source folder{'s' if len(missing) > 1 else ''} too ({folders}), or make a standalone copy with "
             f"`imitate-data export {name} --format minari` where the sources are.")
 
 
-def write_minari_dataset(dataset_id: str, env: gym.Env, metadata: dict,
+def write_minari_dataset(dataset_id: str, env: EnvLike, metadata: dict,
                          episodes: list[Episode] | None = None, sources: list[str] | None = None,
-                         links: list[EpisodeLink] | None = None) -> None:
+                         links: list[EpisodeLink] | None = None, root: Path | None = None) -> None:
     """Write a Minari dataset atomically: own ``episodes`` (tagged by ``sources``, e.g.
-    'random'/'expert'), or ``links`` to episodes of datasets that already exist."""
+    'random'/'expert'), or ``links`` to episodes of datasets that already exist (in the same root)."""
     from minari import __version__ as minari_version
     from minari.dataset.minari_storage import MinariStorage
 
-    final = dataset_path(dataset_id)
+    final = dataset_path(dataset_id, root)
     with writing(final, "dataset"), staging_dir(final) as tmp:
         data = tmp / "data"
         storage = MinariStorage.new(data, observation_space=stored_space(env.observation_space),
@@ -316,7 +223,7 @@ def write_minari_dataset(dataset_id: str, env: gym.Env, metadata: dict,
                 total_steps = sum(len(e) for e in episodes)
             else:
                 for i, link in enumerate(links):
-                    target = os.path.relpath(dataset_path(link.source_id) / "data" / "main_data.hdf5",
+                    target = os.path.relpath(dataset_path(link.source_id, root) / "data" / "main_data.hdf5",
                                              final / "data")
                     f[f"episode_{i}"] = h5py.ExternalLink(target, f"/episode_{link.index}")
                     digests.append(link.sha256)
@@ -358,8 +265,8 @@ def metadata_problem(dataset_id: str, metadata: dict) -> str | None:
     return None
 
 
-def read_metadata(dataset_id: str) -> dict:
-    path = dataset_path(dataset_id) / "data" / "metadata.json"
+def read_metadata(dataset_id: str, root: Path | None = None) -> dict:
+    path = dataset_path(dataset_id, root) / "data" / "metadata.json"
     try:
         metadata = json.loads(path.read_text())
     except FileNotFoundError:
@@ -399,15 +306,15 @@ def reference_scores(metadata: dict, where: str, keys: tuple[str, str] = ("ref_m
     return values[0], values[1]
 
 
-def episode_attrs(dataset_id: str) -> list[dict]:
+def episode_attrs(dataset_id: str, root: Path | None = None) -> list[dict]:
     """Per-episode attributes (source, sha256, total_steps, seed) without reading the data."""
-    with open_hdf5(dataset_id) as f:
+    with open_hdf5(dataset_id, root) as f:
         return [dict(f[f"episode_{i}"].attrs) for i in range(len(f))]
 
 
 @contextlib.contextmanager
-def open_hdf5(dataset_id: str) -> Iterator[h5py.File]:
-    path = dataset_path(dataset_id) / "data" / "main_data.hdf5"
+def open_hdf5(dataset_id: str, root: Path | None = None) -> Iterator[h5py.File]:
+    path = dataset_path(dataset_id, root) / "data" / "main_data.hdf5"
     try:
         f = h5py.File(path, "r")
     except (OSError, ValueError) as e:
@@ -420,11 +327,11 @@ def read_episode(group: h5py.Group) -> dict[str, np.ndarray]:
     return {key: group[key][()] for key in EPISODE_KEYS}
 
 
-def structure_problem(dataset_id: str, metadata: dict) -> str | None:
+def structure_problem(dataset_id: str, metadata: dict, root: Path | None = None) -> str | None:
     """Cheap (no episode is read, no link followed): the HDF5 file opens and holds the episodes
     its metadata counts. None: fine."""
     try:
-        with open_hdf5(dataset_id) as f:
+        with open_hdf5(dataset_id, root) as f:
             n = len(f)
     except DatasetError as e:
         return str(e)
@@ -433,11 +340,11 @@ def structure_problem(dataset_id: str, metadata: dict) -> str | None:
     return None
 
 
-def own_episodes_problem(dataset_id: str) -> str | None:
+def own_episodes_problem(dataset_id: str, root: Path | None = None) -> str | None:
     """The episodes stored in the file itself (not links to a source) against their sha256: the
     check of a small split such as the expert split. None: fine."""
     try:
-        with open_hdf5(dataset_id) as f:
+        with open_hdf5(dataset_id, root) as f:
             for i in range(len(f)):
                 if isinstance(f.get(f"episode_{i}", getlink=True), h5py.ExternalLink):
                     continue
@@ -456,8 +363,9 @@ class EpisodeGroups:
     file's layout allows (``hdf5_direct``), else through h5py. External links resolve through
     files opened once each (HDF5 would otherwise open and close the target file at every link)."""
 
-    def __init__(self, f: h5py.File, folder: Path, dataset_id: str, stack: contextlib.ExitStack):
-        self._f, self._folder, self._dataset_id, self._stack = f, folder, dataset_id, stack
+    def __init__(self, f: h5py.File, root: Path, dataset_id: str, stack: contextlib.ExitStack):
+        self._f, self._root, self._dataset_id, self._stack = f, root, dataset_id, stack
+        self._folder = dataset_path(dataset_id, root) / "data"
         self._targets: dict[str, h5py.File] = {}
         self._links: dict[bytes, tuple[bytes, bytes] | None] | None = None  # name -> external (file, path)
         self._readers: dict[int, EpisodeReader | None] = {}  # id of an open file -> its reader
@@ -482,12 +390,13 @@ class EpisodeGroups:
         filename = link[0].decode()
         if filename not in self._targets:
             path = Path(os.path.normpath(self._folder / filename))
-            if not path.is_relative_to(minari_root()):
+            if not path.is_relative_to(self._root):
                 raise DatasetError(f"{self._dataset_id} episode {i} links to {path}, outside the Minari root "
-                                   f"{minari_root()}: the file is corrupt or was not written by imitate-data.")
+                                   f"{self._root}: the file is corrupt or was not written by imitate-data.")
             if not path.is_file() and path.parent.name == "data":  # a split copied without its sources
-                missing = missing_sources(self._dataset_id) or [path.parent.parent.relative_to(minari_root()).as_posix()]
-                raise DatasetError(missing_sources_message(self._dataset_id, missing))
+                missing = (missing_sources(self._dataset_id, self._root)
+                           or [path.parent.parent.relative_to(self._root).as_posix()])
+                raise DatasetError(missing_sources_message(self._dataset_id, missing, self._root))
             try:
                 self._targets[filename] = self._stack.enter_context(h5py.File(path, "r"))
             except (OSError, ValueError) as e:
@@ -523,13 +432,13 @@ class EpisodeGroups:
 
 
 @contextlib.contextmanager
-def episode_groups(dataset_id: str) -> Iterator[EpisodeGroups]:
+def episode_groups(dataset_id: str, root: Path | None = None) -> Iterator[EpisodeGroups]:
     """The episodes of ``dataset_id``'s HDF5 file, open for the ``with`` block."""
-    with open_hdf5(dataset_id) as f, contextlib.ExitStack() as stack:
-        yield EpisodeGroups(f, dataset_path(dataset_id) / "data", dataset_id, stack)
+    with open_hdf5(dataset_id, root) as f, contextlib.ExitStack() as stack:
+        yield EpisodeGroups(f, _root(root), dataset_id, stack)
 
 
-def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
+def flatten(dataset_id: str, progress: bool = False, root: Path | None = None) -> dict[str, np.ndarray]:
     """Episodes -> flat transition arrays (the only per-episode pass over the HDF5 data).
 
     Each episode is read from a memory map of its file (``EpisodeGroups.read``) and checked as it
@@ -538,9 +447,9 @@ def flatten(dataset_id: str, progress: bool = False) -> dict[str, np.ndarray]:
     dataset's ``content_sha256`` and the floats for NaN and inf."""
     from tqdm import tqdm
 
-    metadata = read_metadata(dataset_id)
+    metadata = read_metadata(dataset_id, root)
     n, n_episodes = metadata["total_steps"], metadata["total_episodes"]
-    with episode_groups(dataset_id) as groups:
+    with episode_groups(dataset_id, root) as groups:
         first, _ = groups.read(0)
         obs_dim, act_dim = first["observations"].shape[1], first["actions"].shape[1]
         del first
@@ -605,22 +514,16 @@ def _verify_hint(metadata: dict) -> str:
             "how to repair it.")
 
 
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def write_cache(dataset_id: str, arrays: dict[str, np.ndarray]) -> None:
+def write_cache(dataset_id: str, arrays: dict[str, np.ndarray], root: Path | None = None) -> None:
     """Store flat arrays as ``.npy`` files beside the Minari data, with a manifest naming the
     dataset checksum they were made from and a sha256 per file (and the verified stamp)."""
-    content_sha256 = read_metadata(dataset_id)["content_sha256"]
+    content_sha256 = read_metadata(dataset_id, root)["content_sha256"]
     n = len(arrays["rewards"])
-    block = np.concatenate([arrays[k].reshape(n, -1) for k in PACKED_KEYS], axis=1, dtype=np.float32)
+    # The float fields share one row-major block (``packed``: a random 256-batch costs 28 us
+    # instead of 67 us on 1.1M transitions here).
+    block = np.concatenate([arrays[k].reshape(n, -1) for k in FLOAT_KEYS], axis=1, dtype=np.float32)
     contents = {"transitions": block, **{k: arrays[k] for k in CACHE_FILES[1:]}}
-    final = dataset_path(dataset_id) / CACHE_DIR
+    final = dataset_path(dataset_id, root) / CACHE_DIR
     with writing(final, "the transition cache"), staging_dir(final) as tmp:
         files = {}
         for key, array in contents.items():
@@ -656,17 +559,9 @@ def _stamp(folder: Path, manifest_text: str, names: list[str]) -> dict:
 
 def _record_verified(folder: Path, stamp: dict) -> None:
     _VERIFIED[str(folder)] = stamp
-    tmp = None
-    try:  # best effort: a read-only root keeps the check in this process only
-        fd, tmp = tempfile.mkstemp(prefix=f".{STAMP_FILE}.", suffix=".tmp", dir=folder)
-        with os.fdopen(fd, "w") as f:
-            json.dump(stamp, f)
-        os.chmod(tmp, file_mode())
-        os.replace(tmp, folder / STAMP_FILE)
-    except OSError:
-        if tmp is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
+    # Best effort: a read-only root keeps the check in this process only.
+    with contextlib.suppress(OSError, DatasetError):
+        atomic_write_text(folder / STAMP_FILE, json.dumps(stamp))
 
 
 def _read_manifest(folder: Path) -> tuple[dict | None, str | None, str]:
@@ -689,20 +584,21 @@ def _read_manifest(folder: Path) -> tuple[dict | None, str | None, str]:
     return manifest, None, text
 
 
-def cache_status(dataset_id: str, check_files: bool = True) -> str | None:
+def cache_status(dataset_id: str, check_files: bool = True, root: Path | None = None) -> str | None:
     """None if the cache matches the dataset, else why not. ``check_files``: also check the
     files' sha256 (once; then only their stat key, see ``STAMP_FILE``)."""
-    folder = dataset_path(dataset_id) / CACHE_DIR
+    folder = dataset_path(dataset_id, root) / CACHE_DIR
     manifest, problem, text = _read_manifest(folder)
     if problem is not None:
         return problem
-    return _cache_problem(dataset_id, folder, manifest, text, check_files)
+    return _cache_problem(dataset_id, folder, manifest, text, check_files, root)
 
 
-def _cache_problem(dataset_id: str, folder: Path, manifest: dict, text: str, check_files: bool) -> str | None:
+def _cache_problem(dataset_id: str, folder: Path, manifest: dict, text: str, check_files: bool,
+                   root: Path | None) -> str | None:
     if manifest.get("format") != CACHE_FORMAT:
         return f"cache format {manifest.get('format')} != {CACHE_FORMAT}"
-    if manifest.get("content_sha256") != read_metadata(dataset_id)["content_sha256"]:
+    if manifest.get("content_sha256") != read_metadata(dataset_id, root)["content_sha256"]:
         return "made from other data (checksum differs)"
     for key, spec in manifest["files"].items():
         path = folder / f"{key}.npy"
@@ -732,45 +628,40 @@ def _cache_problem(dataset_id: str, folder: Path, manifest: dict, text: str, che
     return None
 
 
-def cache_fix(dataset_id: str) -> str:
+def cache_fix(dataset_id: str, root: Path | None = None) -> str:
     """How to remake a damaged cache: it is derived from the (verified) Minari files."""
-    name = read_metadata(dataset_id).get("imitate_data", {}).get("composition", "NAME")
+    name = read_metadata(dataset_id, root).get("imitate_data", {}).get("composition", "NAME")
     return (f"The cache is derived data: load_dataset(..., build=True) or `imitate-data build {name}` (with the "
             "--sizes/--source the dataset was built with) remakes it from the Minari files.")
 
 
-def load_cache(dataset_id: str) -> dict[str, np.ndarray]:
+def load_cache(dataset_id: str, root: Path | None = None) -> dict[str, np.ndarray]:
     """Memory-map the cache, after checking it (``cache_status``; cheap once verified)."""
-    folder = dataset_path(dataset_id) / CACHE_DIR
+    folder = dataset_path(dataset_id, root) / CACHE_DIR
     manifest, problem, text = _read_manifest(folder)
     if problem is None:
-        problem = _cache_problem(dataset_id, folder, manifest, text, check_files=True)
+        problem = _cache_problem(dataset_id, folder, manifest, text, True, root)
     if problem is not None:
-        raise DatasetError(f"{dataset_id} transition cache: {problem}. {cache_fix(dataset_id)}")
+        raise DatasetError(f"{dataset_id} transition cache: {problem}. {cache_fix(dataset_id, root)}")
     specs = manifest["files"]
     try:
         # Plain ndarray views of the maps: indexing a np.memmap subclass costs more per batch.
         arrays = {key: np.load(folder / f"{key}.npy", mmap_mode="r").view(np.ndarray) for key in CACHE_FILES}
     except Exception as e:  # noqa: BLE001 - a damaged .npy header raises ValueError, SyntaxError, TokenError...
-        raise DatasetError(f"{folder} is corrupt ({type(e).__name__}: {e}). {cache_fix(dataset_id)}") from None
+        raise DatasetError(f"{folder} is corrupt ({type(e).__name__}: {e}). {cache_fix(dataset_id, root)}") from None
     for key, array in arrays.items():
         if list(array.shape) != list(specs[key]["shape"]) or str(array.dtype) != specs[key]["dtype"]:
             raise DatasetError(f"{folder / key}.npy holds {array.dtype} {array.shape}, its manifest says "
-                               f"{specs[key]['dtype']} {tuple(specs[key]['shape'])}. {cache_fix(dataset_id)}")
+                               f"{specs[key]['dtype']} {tuple(specs[key]['shape'])}. {cache_fix(dataset_id, root)}")
     block = arrays.pop("transitions")
     obs_dim = arrays["initial_observations"].shape[1]
-    act_dim = block.shape[1] - 2 * obs_dim - 1
-    arrays["observations"] = block[:, :obs_dim]
-    arrays["actions"] = block[:, obs_dim:obs_dim + act_dim]
-    arrays["next_observations"] = block[:, obs_dim + act_dim:-1]
-    arrays["rewards"] = block[:, -1]
-    return arrays
+    return {**arrays, **split_rows(block, obs_dim, block.shape[1] - 2 * obs_dim - 1)}
 
 
-def verify_cache_files(dataset_id: str) -> list[str]:
+def verify_cache_files(dataset_id: str, root: Path | None = None) -> list[str]:
     """Hash every cache file against its manifest (whatever the stamp says); returns the problems found."""
-    folder = dataset_path(dataset_id) / CACHE_DIR
-    status = cache_status(dataset_id, check_files=False)
+    folder = dataset_path(dataset_id, root) / CACHE_DIR
+    status = cache_status(dataset_id, False, root)
     if status is not None:
         return [f"transition cache: {status}"]
     manifest = json.loads((folder / "manifest.json").read_text())

@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import ImmutableDatasetWriter, RandomSampler, TensorDictReplayBuffer, TensorStorage
 
-from imitate_data.transitions import Transitions, split_rows
+from imitate_data.packed import FLOAT_KEYS, split_rows
 
 
 def _view(array) -> torch.Tensor:
@@ -48,21 +48,18 @@ class PackedStorage(TensorStorage):
         return _tensordict(fields, len(index))
 
 
-def replay_buffer(transitions: Transitions, batch_size: int, **kwargs) -> TensorDictReplayBuffer:
-    """See ``Transitions.to_torchrl``."""
-    n = len(transitions)
-    flags = {"terminals": _view(transitions.terminals), "timeouts": _view(transitions.timeouts),
-             "is_expert": _view(transitions.is_expert)}
+def replay_buffer(arrays: dict[str, np.ndarray], block: np.ndarray | None, batch_size: int,
+                  **kwargs) -> TensorDictReplayBuffer:
+    """See ``Transitions.to_torchrl``: ``arrays`` are its fields, ``block`` their packed rows
+    (None where the arrays are not laid out so)."""
+    n = len(arrays["rewards"])
+    flags = {key: _view(arrays[key]) for key in ("terminals", "timeouts", "is_expert")}
     flags["done"] = flags["terminals"] | flags["timeouts"]  # the one array computed: a byte per transition
-    floats = {key: _view(getattr(transitions, key))
-              for key in ("observations", "actions", "next_observations", "rewards")}
-    data = _tensordict({**floats, **flags}, n)
-    block = transitions._float_block
+    data = _tensordict({**{key: _view(arrays[key]) for key in FLOAT_KEYS}, **flags}, n)
     if block is None:  # arrays not laid out as the cache: per-field gathers
         storage = TensorStorage(data, max_size=n)
     else:
-        storage = PackedStorage(data, _view(block), flags, transitions.observations.shape[1],
-                                transitions.actions.shape[1])
+        storage = PackedStorage(data, _view(block), flags, arrays["observations"].shape[1], arrays["actions"].shape[1])
     kwargs.setdefault("sampler", RandomSampler())
     kwargs.setdefault("writer", ImmutableDatasetWriter())
     return TensorDictReplayBuffer(storage=storage, batch_size=batch_size, **kwargs)

@@ -10,12 +10,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from imitate_data.packed import FLOAT_KEYS, split_rows
+
 if TYPE_CHECKING:  # optional extras: imported only by the methods that need them
     from d3rlpy.dataset import MDPDataset
     from torchrl.data import TensorDictReplayBuffer
 
 BATCH_KEYS = ("observations", "actions", "next_observations", "rewards", "terminals", "timeouts")
-FLOAT_KEYS = ("observations", "actions", "next_observations", "rewards")  # packed in rows, in this order
 
 
 def _optional(module: str, extra: str, what: str) -> ModuleType:
@@ -25,14 +26,6 @@ def _optional(module: str, extra: str, what: str) -> ModuleType:
     except ImportError as e:
         raise ImportError(f"{what}() needs {extra}, which is not installed ({e}): pip install "
                           f"'imitate-data[{extra}]'.") from None
-
-
-def split_rows(rows, obs_dim: int, act_dim: int) -> dict:
-    """The four float fields as views of a packed [observations | actions | next_observations |
-    rewards] block, numpy or torch."""
-    d, a = obs_dim, act_dim
-    return {"observations": rows[:, :d], "actions": rows[:, d:d + a], "next_observations": rows[:, d + a:-1],
-            "rewards": rows[:, -1]}
 
 
 @dataclass(frozen=True)
@@ -160,7 +153,8 @@ class Transitions:
         _optional("torchrl", "torchrl", "to_torchrl")
         from imitate_data.torchrl_buffer import replay_buffer
 
-        return replay_buffer(self, batch_size, **kwargs)
+        return replay_buffer({f.name: getattr(self, f.name) for f in fields(self)}, self._float_block, batch_size,
+                             **kwargs)
 
     def observation_stats(self, eps: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
         """Mean and std of the observations (std floored at ``eps``), for standardisation."""

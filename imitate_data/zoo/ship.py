@@ -14,9 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -24,9 +22,9 @@ import numpy as np
 import torch
 
 from imitate_data.collect import base_seed, collect
-from imitate_data.policies import SHIPPED_ZOO, ZooPolicy, sha256_file
+from imitate_data.files import atomic_torch_save, atomic_write_text, sha256_file
+from imitate_data.policies import SHIPPED_ZOO, ZooPolicy
 from imitate_data.registry import D4RL_REF_SCORES, env_id
-from imitate_data.storage import atomic_torch_save
 from imitate_data.zoo.train import SACConfig, default_run_dir
 
 MEDIUM_RANGE = (0.25, 0.45)
@@ -126,10 +124,7 @@ def ship(task: str, run_dir: Path, episodes: int = 100, candidates: int = 3, zoo
                          "env_steps_trained": last_evaluation, "config": checkpoint["config"],
                          "d4rl_expert_reference": D4RL_REF_SCORES[task][1]}
     manifest[task] = entry
-    fd, tmp = tempfile.mkstemp(dir=zoo, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(manifest, f, indent=2, sort_keys=True)
-    os.replace(tmp, manifest_path)
+    atomic_write_text(manifest_path, json.dumps(manifest, indent=2, sort_keys=True))
     return entry
 
 

@@ -21,7 +21,6 @@ import argparse
 import contextlib
 import csv
 import dataclasses
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,10 +31,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from imitate_data.collect import episode_returns
+from imitate_data.files import atomic_file, atomic_torch_save
 from imitate_data.nn import TwinQ
 from imitate_data.policies import TanhGaussianActor
 from imitate_data.registry import env_id
-from imitate_data.storage import atomic_torch_save
 
 EVAL_SEED_BASE = 1_000_000
 
@@ -169,23 +169,18 @@ class SAC:
 
 def evaluate(actor: TanhGaussianActor, task: str, episodes: int, seed_base: int = EVAL_SEED_BASE,
              deterministic: bool = True) -> np.ndarray:
-    """Undiscounted returns of ``episodes`` seeded episodes (seeds ``seed_base + k``)."""
-    env = gym.make(env_id(task))
-    returns = np.zeros(episodes)
+    """Undiscounted returns of ``episodes`` seeded episodes (seeds ``seed_base + k``); sampled
+    actions draw their noise from a generator seeded with ``seed_base``."""
     generator = torch.Generator().manual_seed(seed_base)
-    for k in range(episodes):
-        obs, _ = env.reset(seed=seed_base + k)
-        done = False
-        while not done:
-            with torch.no_grad():
-                mean, log_std = actor(torch.as_tensor(obs, dtype=torch.float32))
-                pre = mean if deterministic else mean + log_std.exp() * torch.randn(
-                    mean.shape, generator=generator)
-            obs, rew, terminated, truncated, _ = env.step(torch.tanh(pre).numpy())
-            returns[k] += rew
-            done = terminated or truncated
-    env.close()
-    return returns
+
+    @torch.no_grad()
+    def act(obs: np.ndarray) -> np.ndarray:
+        mean, log_std = actor(torch.as_tensor(obs, dtype=torch.float32))
+        pre = mean if deterministic else mean + log_std.exp() * torch.randn(mean.shape, generator=generator)
+        return torch.tanh(pre).numpy()
+
+    with gym.make(env_id(task)) as env:
+        return episode_returns(env, act, episodes, seed_base)
 
 
 class Trainer:
@@ -236,12 +231,10 @@ class Trainer:
         self._rewrite_log()  # drop log rows written after this checkpoint
 
     def _rewrite_log(self) -> None:
-        tmp = self.run_dir / "log.csv.tmp"
-        with open(tmp, "w", newline="") as f:
+        with atomic_file(self.run_dir / "log.csv") as tmp, open(tmp, "w", newline="") as f:
             writer = csv.DictWriter(f, self.LOG_FIELDS)
             writer.writeheader()
             writer.writerows(self.history)
-        os.replace(tmp, self.run_dir / "log.csv")
 
     def _evaluate(self) -> None:
         returns = evaluate(self.agent.actor, self.cfg.task, self.cfg.eval_episodes)

@@ -1,0 +1,10 @@
+"""The errors of data on disk, below every module that reads or writes it."""
+from __future__ import annotations
+
+
+class DatasetError(RuntimeError):
+    """A dataset on disk is missing, corrupt, truncated or of another version."""
+
+
+class StorageError(DatasetError):
+    """A folder cannot be written: read-only, not a folder, or without the free space needed."""
