@@ -39,7 +39,8 @@ import minari
 import numpy as np
 import torch
 
-from imitate_data import DatasetSizes, compose, load_dataset
+from imitate_data import DatasetSizes, load_dataset
+from imitate_data.sources import zoo
 
 
 def ours(name, sizes) -> float:
@@ -128,8 +129,8 @@ def main() -> None:
     cache_mb = sum(p.stat().st_size for sid in ds.minari_ids.values()
                    for p in (storage.dataset_path(sid) / storage.CACHE_DIR).glob("*.npy")) / 1e6
     minari_s = statistics.median(with_minari(ds.minari_ids["offline"]) for _ in range(max(1, args.repeats // 2)))
-    comp = compose.recipe(ds.composition, sizes)
-    copied = [comp.offline_source, comp.expert_source, *ds.minari_ids.values()]
+    recipe = zoo.recipe(ds.composition, sizes)
+    copied = [recipe.offline_source, recipe.expert_source, *ds.minari_ids.values()]
     with tempfile.TemporaryDirectory(dir=args.scratch) as scratch:
         firsts = [first_load(args.name, sizes, copied, Path(scratch)) for _ in range(max(1, args.repeats // 2))]
     first_s = statistics.median(wall for wall, _ in firsts)

@@ -6,17 +6,19 @@
     ds.normalize_score(episode_return)           # 0 = random policy, 100 = expert
 
 Besides the data, the face also holds what the learners in ``agents`` share with the zoo's
-trainer: the network pieces and the Gaussian policy density (``nn``), the evaluation routine
-(``episode_returns``) and the atomic writes of run folders (``files``).
+trainer (``agents`` imports nothing else from this package): the network pieces and the
+Gaussian policy density (``nn``), the evaluation routine (``episode_returns``) and the atomic
+writes of run folders (``files``).
 """
 from imitate_data.collect import episode_returns
 from imitate_data.dataset import ImitationDataset, build_dataset, load_dataset
+from imitate_data.envs import EnvironmentUnavailable
 from imitate_data.errors import DatasetError
 from imitate_data.files import atomic_file, atomic_torch_save, atomic_write_text, check_folder
-from imitate_data.importers import EnvironmentUnavailable, robotics_datasets
 from imitate_data.nn import (LOG_STD_MAX, LOG_STD_MIN, FP32Linear, TwinQ, gaussian_log_density, orthogonal_init,
                              tanh_log_det)
 from imitate_data.registry import DatasetSizes, list_datasets
+from imitate_data.sources.minari import robotics_datasets
 from imitate_data.transitions import BATCH_KEYS, TorchTransitions, Transitions
 from imitate_data.wrappers import AbsorbingState, NormalizedScore, StandardizeObservation, add_absorbing_state
 

@@ -1,6 +1,6 @@
 """imitate-data list | build NAME... | info NAME | verify NAME | export NAME --format d4rl|minari
 
-build, info, verify and export take ``--source d4rl|minari`` for imported data (see ``importers``)."""
+build, info, verify and export take ``--source d4rl|minari`` for imported data (see ``sources``)."""
 from __future__ import annotations
 
 import argparse
@@ -8,9 +8,11 @@ import json
 import sys
 from pathlib import Path
 
-from imitate_data import compose, importers, storage
-from imitate_data.dataset import build_dataset, load_dataset, load_splits
-from imitate_data.registry import Composition, DatasetSizes, list_datasets, parse_name
+from imitate_data import sources, storage
+from imitate_data.dataset import load_dataset, load_splits, make_ready
+from imitate_data.envs import EnvironmentUnavailable
+from imitate_data.errors import DatasetError
+from imitate_data.registry import DatasetSizes
 
 
 def _disk_mb(dataset_id: str) -> float:
@@ -18,38 +20,17 @@ def _disk_mb(dataset_id: str) -> float:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file() and not p.is_symlink()) / 1e6
 
 
-def _recipe(args) -> tuple[Composition, compose.SplitRecipe, list[str]]:
-    """The composition, its recipe and what keeps it from being ready, for zoo data or an import."""
-    if args.source == "zoo":
-        comp = parse_name(args.name)
-        return comp, compose.recipe(comp, args.sizes), compose.status(comp, args.sizes)
-    comp, _ = importers.composition(args.name, args.source)
-    recipe = importers.imported_recipe(args.name, args.source, args.sizes)
-    return comp, recipe, compose.splits_status(recipe)
-
-
-def cmd_list(args) -> int:
-    """Every dataset and its state; one that cannot be read is named, and the others still listed."""
+def cmd_list(args: argparse.Namespace) -> int:
+    """Every dataset and its state, then the imports found; one that cannot be read is named,
+    and the others still listed."""
     broken: list[str] = []
-    for name in list_datasets():
-        try:
-            problems = compose.status(parse_name(name), args.sizes)
-        except (storage.DatasetError, ValueError) as e:
-            broken.append(f"{name}: {e}")
-            print(f"{name:32s} broken (below)")
-            continue
-        print(f"{name:32s} {'ready' if not problems else 'not built'}")
-    imported = importers.imported_compositions(broken)
-    if imported:
-        print("\nimported (--source):")
-    for source, sizes, recipe in imported:
-        try:
-            ready = not compose.splits_status(recipe)
-        except (storage.DatasetError, ValueError) as e:
-            broken.append(f"{recipe.name} --source {source}: {e}")
-            ready = None
-        state = "ready" if ready else "incomplete" if ready is not None else "broken (below)"
-        print(f"{recipe.name:32s} {state}  --source {source}  ({importers.namespace(source, sizes)})")
+    for imported in (False, True):
+        lines = [line for source in sources.SOURCES.values() if source.imported == imported
+                 for line in source.listed(args.sizes, broken)]
+        if imported and lines:
+            print("\nimported (--source):")
+        for line in lines:
+            print(line)
     for line in broken:
         print(f"imitate-data: broken: {line}", file=sys.stderr)
     if broken:
@@ -57,18 +38,24 @@ def cmd_list(args) -> int:
     return 1 if broken else 0
 
 
-def cmd_build(args) -> int:
+def _inputs(args: argparse.Namespace) -> sources.Inputs:
+    return sources.Inputs(parse_files(args.file), args.d4rl_dir, args.download)
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    source = sources.get(args.source)
     for name in args.names:
-        if args.source == "zoo":
-            build_dataset(name, args.sizes, force=args.force, progress=not args.quiet, jobs=args.jobs)
-        else:
-            _load(args, name)  # imports what is missing or changed
-        print(f"{importers.composition(name, args.source)[0].name}: ready")
+        plan = source.plan(sources.composition(name, source), args.sizes, _inputs(args))
+        source.build(plan, progress=not args.quiet, force=args.force, jobs=args.jobs)
+        make_ready(source, plan, build=False)  # anything the build could not mend is an error, with its fix
+        print(f"{plan.composition.name}: ready")
     return 0
 
 
-def cmd_info(args) -> int:
-    comp, recipe, problems = _recipe(args)
+def cmd_info(args: argparse.Namespace) -> int:
+    source = sources.get(args.source)
+    plan = source.recorded(sources.composition(args.name, source), args.sizes)
+    comp, recipe, problems = plan.composition, plan.recipe, source.status(plan)
     info = {"name": comp.name, "source": args.source, "status": "ready" if not problems else problems,
             "minari_ids": recipe.split_ids,
             "sources": {"offline": recipe.offline_source, "expert": recipe.expert_source}}
@@ -82,8 +69,7 @@ def cmd_info(args) -> int:
             "ref_min_score": ds.ref_min_score, "ref_max_score": ds.ref_max_score,
             "d4rl_ref_scores": [meta.get("d4rl_ref_min_score"), meta.get("d4rl_ref_max_score")],
             "content_sha256": meta["content_sha256"],
-            **({"zoo": meta["imitate_data"]["zoo"]} if args.source == "zoo" else
-               {"inputs": meta["imitate_data"]["inputs"], "evaluation_note": ds.evaluation_note}),
+            **source.info(comp, meta),
             "disk_mb": {sid: round(_disk_mb(sid), 1)
                         for sid in [recipe.offline_source, recipe.expert_source, *recipe.split_ids.values()]},
         })
@@ -91,10 +77,10 @@ def cmd_info(args) -> int:
     return 0
 
 
-def cmd_verify(args) -> int:
+def cmd_verify(args: argparse.Namespace) -> int:
     from imitate_data.verify import repair, verify
 
-    comp, _ = importers.composition(args.name, args.source)
+    comp = sources.composition(args.name, sources.get(args.source))
     problems = verify(comp.name, args.sizes, progress=not args.quiet, source=args.source)
     if not problems:
         print(f"{comp.name}: OK (checksums, Minari integrity rules, caches)")
@@ -124,7 +110,7 @@ def _load(args, name: str):
                         files=parse_files(args.file), folder=args.d4rl_dir, download=args.download)
 
 
-def cmd_export(args) -> int:
+def cmd_export(args: argparse.Namespace) -> int:
     from imitate_data.export import export_d4rl, export_minari
 
     ds = _load(args, args.name)
@@ -141,9 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="imitate-data", description="Offline imitation benchmark datasets.")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="the 12 datasets and whether each is built").set_defaults(func=cmd_list)
-    p = sub.add_parser("build", help="record and compose datasets from the policy zoo")
+    p = sub.add_parser("build", help="record and compose datasets from the policy zoo (or import them: --source)")
     p.add_argument("names", nargs="+")
-    p.add_argument("--force", action="store_true", help="re-record the sources too")
+    p.add_argument("--force", action="store_true", help="re-record (or re-import) the sources too")
     p.add_argument("--jobs", type=int, default=1, help="processes that record (default 1; the bytes are the same "
                    "whatever the number; 2 on two free cores about halves the recording time)")
     p.set_defaults(func=cmd_build)
@@ -163,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=cmd_export)
     for command in ("build", "info", "verify", "export"):
         p = sub.choices[command]
-        p.add_argument("--source", choices=["zoo", *importers.SOURCES], default="zoo",
+        p.add_argument("--source", choices=list(sources.SOURCES), default=sources.DEFAULT,
                        help="our zoo's data (default), or data imported from D4RL's files or Minari datasets")
     for command in ("build", "export"):
         p = sub.choices[command]
@@ -178,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args.sizes = DatasetSizes.parse(args.sizes)
         return args.func(args)
-    except (ValueError, storage.DatasetError, FileNotFoundError, importers.EnvironmentUnavailable) as e:
+    except (ValueError, DatasetError, FileNotFoundError, EnvironmentUnavailable) as e:
         print(f"imitate-data: error: {e}", file=sys.stderr)
         return 2
 

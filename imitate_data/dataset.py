@@ -2,7 +2,7 @@
 
 The data comes from our own zoo (``source="zoo"``, the default), from D4RL's files
 (``source="d4rl"``) or from Minari datasets (``source="minari"``, also the robotics
-compositions); see ``importers`` for the last two."""
+compositions); see ``sources``."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -11,9 +11,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from imitate_data import compose, importers, storage
-from imitate_data.registry import Composition, DatasetSizes, InputTypeError, check_name, env_id
-from imitate_data.storage import DatasetError
+from imitate_data import sources, storage
+from imitate_data.errors import DatasetError
+from imitate_data.registry import Composition, DatasetSizes, InputTypeError, check_name
+from imitate_data.sources import Inputs, Plan, Source
 from imitate_data.transitions import Transitions
 
 
@@ -50,15 +51,12 @@ class ImitationDataset:
     @property
     def source(self) -> str:
         """Where the data came from: 'zoo' (ours), 'd4rl' or 'minari'."""
-        return self.metadata["imitate_data"].get("source", "zoo")
+        return self.metadata["imitate_data"].get("source", sources.DEFAULT)
 
     @property
     def evaluation_note(self) -> str:
         """How far scores measured in ``make_env()`` compare with the papers'."""
-        if self.source != "zoo":
-            return self.metadata["imitate_data"]["evaluation_note"]
-        return (f"Recorded by imitate-data in {env_id(self.composition.task)}, which make_env() gives; the papers "
-                "used D4RL's gym v2 data, so their numbers compare only approximately.")
+        return sources.get(self.source).evaluation_note(self.composition, self.metadata)
 
     @property
     def approximate_scores(self) -> bool:
@@ -69,9 +67,7 @@ class ImitationDataset:
     def make_env(self, **kwargs) -> gym.Env:
         """The Gymnasium environment the data came from (``gym.make`` kwargs pass through); for
         D4RL data its v5 successor (see ``evaluation_note``)."""
-        if self.source == "zoo":
-            return gym.make(env_id(self.composition.task), **kwargs)
-        return importers.make_dataset_env(self.metadata, **kwargs)
+        return sources.get(self.source).make_env(self.composition, self.metadata, **kwargs)
 
     def normalize_score(self, returns):
         """100 * (R - ref_min) / (ref_max - ref_min) on this package's measured reference scores."""
@@ -94,15 +90,12 @@ class ImitationDataset:
             return {split: minari.load_dataset(sid) for split, sid in self.minari_ids.items()}
 
 
-def check_arguments(name: object, sizes: object, source: object = "zoo", files: object = None,
-                    folder: object = None) -> None:
+def check_arguments(name: object, sizes: object, files: object = None, folder: object = None) -> None:
     """Clear errors for arguments of the wrong type, before anything is read or written."""
     check_name(name)
     if not isinstance(sizes, DatasetSizes):
         raise InputTypeError(f"sizes must be a DatasetSizes, e.g. DatasetSizes(offline_steps=5000) (or "
                              f"DatasetSizes.parse('offline_steps=5000')), not {type(sizes).__name__} ({sizes!r}).")
-    if not isinstance(source, str):
-        raise InputTypeError(f"source must be 'zoo', 'd4rl' or 'minari', not {type(source).__name__} ({source!r}).")
     if files is not None and (not isinstance(files, dict)
                               or not all(isinstance(k, str) and isinstance(v, (str, Path)) for k, v in files.items())):
         raise InputTypeError(f"files must map levels to paths, e.g. {{'random': 'hopper_random-v2.hdf5', 'expert': "
@@ -113,10 +106,26 @@ def check_arguments(name: object, sizes: object, source: object = "zoo", files: 
 
 def build_dataset(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: bool = True,
                   force: bool = False, jobs: int = 1) -> None:
-    """Record and compose ``name`` (and its sources) unless already built and current; ``jobs``
-    processes record (the same bytes whatever their number)."""
+    """Record and compose ``name`` (and its sources) from the zoo unless already built and
+    current; ``jobs`` processes record (the same bytes whatever their number)."""
     check_arguments(name, sizes)
-    compose.build(name, sizes, progress=progress, force=force, jobs=jobs)
+    zoo = sources.get(sources.DEFAULT)
+    zoo.build(zoo.plan(sources.composition(name, zoo), sizes, Inputs()), progress=progress, force=force, jobs=jobs)
+
+
+def make_ready(source: Source, plan: Plan, *, build: bool = True, progress: bool = True) -> None:
+    """Check ``plan``'s status; build what it lacks (unless ``build`` is False: then say how), and
+    check again: afterwards it loads, or this raised why not."""
+    comp = plan.composition
+    problems = source.status(plan)
+    if not problems:
+        return
+    if not build:
+        raise DatasetError(f"{source.describe(comp)} is not ready: {'; '.join(problems)}. {source.build_hint(comp)}")
+    source.build(plan, progress=progress)
+    problems = source.status(plan)
+    if problems:
+        raise DatasetError(f"{source.describe(comp)}: still not ready after {source.build_verb}: {'; '.join(problems)}")
 
 
 def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes: DatasetSizes = DatasetSizes(),
@@ -128,26 +137,13 @@ def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes:
     ``source="d4rl"`` composes D4RL's files (``files={"random": path, "expert": path}``, or
     ``folder`` / ``$IMITATE_DATA_D4RL_DIR`` holding ``hopper_random-v2.hdf5`` ...);
     ``source="minari"`` composes datasets in the local Minari root (``download=True``: let
-    Minari fetch them), including the robotics compositions (``importers.robotics_datasets()``).
+    Minari fetch them), including the robotics compositions (``robotics_datasets()``).
     """
-    check_arguments(name, sizes, source, files, folder)
-    if source != "zoo":
-        comp, split_ids = importers.prepare(name, source, sizes=sizes, files=files, folder=folder, download=download,
-                                            build_missing=build, progress=progress)
-        return load_splits(comp, sizes, split_ids)
-    if files is not None or folder is not None or download:
-        raise ValueError("files=, folder= and download= are for imported data: pass source='d4rl' or 'minari'.")
-    comp, _ = importers.composition(name, source)
-    problems = compose.status(comp, sizes)
-    if problems:
-        if not build:
-            raise DatasetError(f"{comp.name} is not ready: {'; '.join(problems)}. Build it with "
-                               f"`imitate-data build {comp.name}` or load_dataset(..., build=True).")
-        compose.build(comp.name, sizes, progress=progress)
-        problems = compose.status(comp, sizes)
-        if problems:
-            raise DatasetError(f"{comp.name}: still not ready after building: {'; '.join(problems)}")
-    return load_splits(comp, sizes, compose.recipe(comp, sizes).split_ids)
+    check_arguments(name, sizes, files, folder)
+    found = sources.get(source)
+    plan = found.plan(sources.composition(name, found), sizes, Inputs(files, folder, download))
+    make_ready(found, plan, build=build, progress=progress)
+    return load_splits(plan.composition, sizes, plan.recipe.split_ids)
 
 
 def load_splits(comp: Composition, sizes: DatasetSizes, split_ids: dict[str, str]) -> ImitationDataset:

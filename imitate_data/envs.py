@@ -6,7 +6,7 @@ A dataset's metadata records the environment it came from as a Gymnasium ``EnvSp
 a request: its ``id`` must be registered by Gymnasium's MuJoCo tasks or gymnasium-robotics
 (the code that runs is the registry's, never the file's), its kwargs must be arguments the
 task's constructor takes, with plain JSON values of the type of the default (none may name a
-file), its wrappers must be the observation filters the importers add, and
+file), its wrappers must be the observation filters the imports add (sources.minari), and
 ``max_episode_steps`` must be a sane integer. Anything else is refused with the id and the
 reason (``EnvironmentRefused``).
 """
@@ -29,7 +29,7 @@ ALLOWED_WRAPPERS = {
 }
 # Constructor arguments that name files or take objects: never taken from data (unless equal to the default).
 FORBIDDEN_KWARGS = ("xml_file", "model_path", "fullpath", "observation_space")
-MAX_EPISODE_STEPS = 1_000_000
+MAX_RECORDED_TIME_LIMIT = 1_000_000  # the largest max_episode_steps a recorded spec may ask for
 
 
 class EnvironmentUnavailable(RuntimeError):
@@ -167,8 +167,9 @@ def safe_request(env: str | EnvSpec) -> tuple[str, dict, int | None, list[tuple[
         raise _refuse(env.id, f"the data names entry point {env.entry_point!r}, but {env.id} is registered as "
                               f"{spec.entry_point!r}")
     steps = env.max_episode_steps
-    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= MAX_EPISODE_STEPS):
-        raise _refuse(env.id, f"max_episode_steps must be an integer in [1, {MAX_EPISODE_STEPS}], got {steps!r}")
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int)
+                              or not 1 <= steps <= MAX_RECORDED_TIME_LIMIT):
+        raise _refuse(env.id, f"max_episode_steps must be an integer in [1, {MAX_RECORDED_TIME_LIMIT}], got {steps!r}")
     return spec.id, _check_kwargs(spec, env.kwargs or {}), steps, _check_wrappers(env.id, env.additional_wrappers)
 
 
@@ -207,3 +208,11 @@ def spec_from_json(text: object, where: str) -> EnvSpec:
         return EnvSpec.from_json(text)
     except Exception as e:  # noqa: BLE001 - json and EnvSpec raise several kinds for malformed specs
         raise EnvironmentRefused(f"{where}: the recorded env_spec cannot be read ({type(e).__name__}: {e}).") from None
+
+
+def make_dataset_env(metadata: dict, **kwargs) -> gym.Env:
+    """The environment recorded in an imported dataset's metadata (``ImitationDataset.make_env``),
+    made only from a registered id with checked arguments."""
+    if "env_spec" not in metadata:
+        raise EnvironmentUnavailable(f"{metadata.get('dataset_id')} records no environment: its source had none.")
+    return make_env(spec_from_json(metadata["env_spec"], str(metadata.get("dataset_id"))), **kwargs)

@@ -10,8 +10,9 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
-from imitate_data import compose, importers, storage
-from imitate_data.registry import DatasetSizes, parse_name
+from imitate_data import compose, sources, storage
+from imitate_data.errors import DatasetError
+from imitate_data.registry import DatasetSizes
 
 
 def _inside(space, array: np.ndarray) -> bool:
@@ -27,7 +28,7 @@ def verify_minari_dataset(dataset_id: str, progress: bool = False) -> list[str]:
     try:
         metadata = storage.read_metadata(dataset_id)
         spaces = MinariStorage.read(storage.dataset_path(dataset_id) / "data")
-    except (storage.DatasetError, ValueError, KeyError, TypeError) as e:
+    except (DatasetError, ValueError, KeyError, TypeError) as e:
         return [f"{dataset_id}: metadata unreadable ({e})"]
     problems: list[str] = []
     if "imitate_data" in metadata and (problem := compose.metadata_problem(dataset_id, metadata)) is not None:
@@ -64,7 +65,7 @@ def verify_minari_dataset(dataset_id: str, progress: bool = False) -> list[str]:
                 if digest != group.attrs.get("sha256"):
                     problems.append(f"{where}: data does not match its sha256")
                 digests.append(digest)
-    except storage.DatasetError as e:
+    except DatasetError as e:
         return problems + [str(e)]
     if steps != metadata["total_steps"]:
         problems.append(f"{dataset_id}: episodes hold {steps} steps, metadata says {metadata['total_steps']}")
@@ -76,14 +77,12 @@ def verify_minari_dataset(dataset_id: str, progress: bool = False) -> list[str]:
 def verify(name: str, sizes: DatasetSizes = DatasetSizes(), progress: bool = True, source: str = "zoo") -> list[str]:
     """Every problem of composition ``name`` (built from the zoo, or imported from ``source``
     'd4rl' / 'minari'), its sources, its splits and their caches."""
-    if source == "zoo":
-        comp = parse_name(name)
-        recipe = compose.recipe(comp, sizes)
-    else:
-        try:
-            recipe = importers.imported_recipe(name, source, sizes)
-        except storage.DatasetError as e:
-            return [str(e)]
+    found = sources.get(source)
+    try:
+        plan = found.recorded(sources.composition(name, found), sizes)
+    except DatasetError as e:
+        return [str(e)]
+    recipe = plan.recipe
     ids = [recipe.offline_source, recipe.expert_source, *recipe.split_ids.values()]
     missing = [sid for sid in ids if not storage.exists(sid)]
     if missing:
@@ -93,13 +92,13 @@ def verify(name: str, sizes: DatasetSizes = DatasetSizes(), progress: bool = Tru
     problems = [p for sid in ids for p in verify_minari_dataset(sid, progress)]
     # Zoo data is also checked against the shipped policies; imports have no inputs here to compare.
     try:
-        problems += compose.status(comp, sizes) if source == "zoo" else compose.splits_status(recipe)
-    except (storage.DatasetError, ValueError) as e:
+        problems += found.status(plan)
+    except (DatasetError, ValueError) as e:
         problems.append(str(e))
     for sid in recipe.split_ids.values():
         try:
             problems += [f"{sid}: {p}" for p in storage.verify_cache_files(sid)]
-        except (storage.DatasetError, ValueError) as e:
+        except (DatasetError, ValueError) as e:
             problems.append(f"{sid}: {e}")
     return sorted(set(problems), key=problems.index)
 
@@ -108,23 +107,12 @@ def repair(name: str, problems: list[str], sizes: DatasetSizes = DatasetSizes(),
     """The cheapest command that repairs ``problems`` (from ``verify``). Sources are the authority:
     only re-recording them (zoo: ``--force``) or importing them again repairs them. Splits and
     their caches are derived from the sources: a plain build composes whatever is wrong again."""
-    comp = importers.composition(name, source)[0]
+    found = sources.get(source)
+    comp = sources.composition(name, found)
     try:
-        recipe = compose.recipe(comp, sizes) if source == "zoo" else importers.imported_recipe(name, source, sizes)
-        sources = [recipe.offline_source, recipe.expert_source]
-        damaged = [sid for sid in sources if any(sid in p for p in problems)]  # by id, or by a path holding it
-    except (storage.DatasetError, ValueError):  # the import's own record is unreadable
-        sources, damaged = None, [None]
-    sizes_arg = compose.sizes_argument(sizes)
-    if source == "zoo":
-        if damaged:
-            return (f"`imitate-data build {comp.name} --force{sizes_arg}` (re-records the sources: "
-                    f"{', '.join(damaged)} is damaged or stale)")
-        return f"`imitate-data build {comp.name}{sizes_arg}` (composes the splits and their caches again)"
-    inputs = "--d4rl-dir FOLDER (or --file LEVEL=PATH ...)" if source == "d4rl" else "[--download]"
-    build = f"`imitate-data build {comp.name} --source {source} {inputs}{sizes_arg}`"
-    if damaged:
-        folders = ([storage.dataset_path(sid) for sid in damaged] if sources is not None
-                   else [storage.minari_root() / importers.namespace(source, sizes) / comp.task])
-        return f"delete {', '.join(map(str, folders))}, then {build} with the original data"
-    return f"{build} (composes the splits and their caches again)"
+        plan = found.recorded(comp, sizes)
+        damaged: list[str | None] = [sid for sid in (plan.recipe.offline_source, plan.recipe.expert_source)
+                                     if any(sid in p for p in problems)]  # by id, or by a path holding it
+    except (DatasetError, ValueError):  # the import's own record is unreadable
+        plan, damaged = None, [None]
+    return found.repair(comp, sizes, plan, damaged)

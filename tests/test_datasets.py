@@ -15,7 +15,8 @@ import pytest
 
 from conftest import SMALL
 from imitate_data import DatasetError, DatasetSizes, list_datasets, load_dataset
-from imitate_data import compose, storage
+from imitate_data import storage
+from imitate_data.sources import zoo
 from imitate_data.registry import COMPOSITIONS, parse_name, source_id
 from imitate_data.transitions import BATCH_KEYS
 from imitate_data.verify import verify
@@ -430,7 +431,7 @@ def test_medium_and_few_expert_compositions_share_sources(small_dataset):
     assert few.offline.is_expert.sum() < small_dataset.offline.is_expert.sum()
     np.testing.assert_array_equal(few.expert.observations, small_dataset.expert.observations)
     assert medium.metadata["imitate_data"]["recipe"]["offline_source"] == source_id("hopper", "medium", SMALL)
-    assert compose.status(medium.composition, SMALL) == []
+    assert zoo.status(medium.composition, SMALL) == []
 
 
 def test_dataset_of_another_format_version_is_refused(private_copy):

@@ -18,10 +18,12 @@ from gymnasium.envs.registration import EnvSpec
 from minari.data_collector.episode_buffer import EpisodeBuffer
 from minari.dataset.minari_storage import MinariStorage
 
-from imitate_data import DatasetError, list_datasets, load_dataset, storage
+from imitate_data import DatasetError, list_datasets, load_dataset, robotics_datasets, storage
+from imitate_data.envs import EnvironmentUnavailable, make_env
 from imitate_data.export import export_d4rl, export_minari
-from imitate_data.importers import (ROBOTICS_TASKS, EnvironmentUnavailable, make_env, read_d4rl,
-                                    robotics_datasets)
+from imitate_data.files import sha256_file
+from imitate_data.sources.d4rl import read_d4rl
+from imitate_data.sources.minari import ROBOTICS_TASKS
 from imitate_data.verify import verify_minari_dataset
 
 HOPPER_EXPERT_ENDS = ["terminal", "terminal", "timeout"]  # every third expert trajectory times out
@@ -123,7 +125,7 @@ def test_d4rl_metadata_scores_env_and_namespace(d4rl_dataset, d4rl_dir):
     assert "Hopper-v2" in ds.evaluation_note and "approximate" in ds.evaluation_note
     assert (ds.ref_min_score, ds.ref_max_score) == (-20.272305, 3234.3)
     np.testing.assert_allclose(ds.normalize_score([3234.3]), [100.0])
-    assert meta["inputs"]["expert"] == [storage.sha256_file(folder / "hopper_expert-v2.hdf5")]
+    assert meta["inputs"]["expert"] == [sha256_file(folder / "hopper_expert-v2.hdf5")]
     assert len(ds.metadata["content_sha256"]) == 64
     env = ds.make_env()
     assert env.spec.id == "Hopper-v5" and env.observation_space.shape == (11,)
