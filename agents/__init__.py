@@ -7,17 +7,8 @@ one loop.
     from agents import train
     history = train("recoil", load_dataset("hopper-random+expert"), steps=100_000, seed=0)
 """
-from agents.bc import BC, BCAll
-from agents.iqlearn import IQLearn
-from agents.ivlearn import IVLearn
-from agents.loop import Algorithm, train
-from agents.oril import ORIL
-from agents.rce import RCE
-from agents.recoil import ReCOIL, ReCOILEq15
-from agents.smodice import SMODICE
-
-ALGORITHMS: dict[str, type[Algorithm]] = {
-    cls.name: cls for cls in (ReCOIL, ReCOILEq15, IVLearn, SMODICE, ORIL, RCE, IQLearn, BC, BCAll)
-}
+from agents.algorithm import Algorithm
+from agents.loop import train
+from agents.registry import ALGORITHMS
 
 __all__ = ["ALGORITHMS", "Algorithm", "train"]

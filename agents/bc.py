@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 import torch
 
-from agents.loop import Algorithm, weighted_log_likelihood_loss
+from agents.algorithm import Algorithm
+from agents.losses import weighted_log_likelihood_loss
 from agents.networks import GaussianPolicy, adam
 from agents.options import BATCH, LR, WIDTH, option
 
@@ -30,7 +31,6 @@ class BC(Algorithm):
         super().__init__(obs_dim, act_dim, cfg, total_steps)
         self.policy = GaussianPolicy(obs_dim, act_dim, cfg.hidden)
         self.optimizer = adam(self.policy.parameters(), lr=cfg.lr)
-        self.modules = {"policy": self.policy, "optimizer": self.optimizer}
         self.batch_sizes = {self.source: cfg.batch_size}
 
     def loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

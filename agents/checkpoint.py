@@ -20,8 +20,12 @@ from pathlib import Path
 
 import torch
 
+from imitate_data import check_folder
+
 FORMAT = 2
-STALE_PATTERNS = (".checkpoint.pt.*.tmp", "*.csv.tmp", "*.tmp.png", ".*.tmp")  # left by a killed write
+# Left by a killed write: files.atomic_file's ".<name>.<random>.tmp", and the "log.csv.tmp" and
+# "curve.tmp.png" of the versions before it (a run folder may hold what an older version left).
+STALE_PATTERNS = (".*.tmp", "*.csv.tmp", "*.tmp.png")
 
 
 class CheckpointError(ValueError):
@@ -125,8 +129,6 @@ def check_dataset(path: Path, state: dict, dataset) -> None:
 def prepare_out(out: Path, resume: bool, overwrite: bool) -> None:
     """Make ``out`` ready for a run: a writable folder, without the temporary files of a killed
     write, and never holding an earlier run unless ``resume`` or ``overwrite`` says so."""
-    from imitate_data.storage import check_folder
-
     check_folder(out, "the run folder (--out)")
     for pattern in STALE_PATTERNS:
         for stale in out.glob(pattern):

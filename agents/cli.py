@@ -12,7 +12,8 @@ from agents import ALGORITHMS, train
 from imitate_data import DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset
 
 
-def _options(items: list[str]) -> dict:
+def options_of(items: list[str]) -> dict:
+    """``--set KEY=VALUE`` items -> options (Python literals, else plain strings)."""
     options = {}
     for item in items:
         key, sep, value = item.partition("=")
@@ -56,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out or Path("runs") / "agents" / f"{args.algorithm}-{dataset.name}-seed{args.seed}"
         history = train(args.algorithm, dataset, steps=args.steps, seed=args.seed, eval_every=args.eval_every,
                         eval_episodes=args.eval_episodes, out_dir=out, resume=args.resume, overwrite=args.overwrite,
-                        precision=args.precision, compile=args.compile, log=args.log, **_options(args.options))
+                        precision=args.precision, compile=args.compile, log=args.log, **options_of(args.options))
     except (ValueError, DatasetError, FileNotFoundError, EnvironmentUnavailable, ImportError) as e:
         print(f"imitate-train: error: {e}", file=sys.stderr)
         return 2

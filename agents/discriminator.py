@@ -33,7 +33,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from agents.loop import Algorithm
+from agents.algorithm import Algorithm, Stateful
 from agents.networks import adam, mlp
 
 
@@ -48,10 +48,12 @@ class DiscriminatorOptions:
     disc_hidden: int = 256
 
 
-class Discriminator:
+class Discriminator(Stateful):
     """``D(x) = sigma(MLP_tanh(x))`` trained to output 1 on expert inputs and 0 on offline ones;
     its logit estimates ``log d^E(x) / d^O(x)``. ``x`` is the state (with its absorbing
     indicator, when the data has one) or the state-action pair."""
+
+    state_values = ("steps", "last_loss")
 
     def __init__(self, obs_dim: int, act_dim: int, opts: DiscriminatorOptions):
         self.opts = opts
@@ -106,15 +108,6 @@ class Discriminator:
     def reward(self, transitions: dict) -> torch.Tensor:
         """``log D / (1 - D)``, the logit: approximately ``log d^E / d^O`` (``predict_reward``)."""
         return self.logits(self.inputs(transitions))
-
-    def state_dict(self) -> dict:
-        return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "steps": self.steps, "last_loss": self.last_loss}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.net.load_state_dict(state["net"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.steps, self.last_loss = state["steps"], state["last_loss"]
 
 
 class DiscriminatorRewardAlgorithm(Algorithm):

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import torch
 
 from agents.divergences import get_divergence
-from agents.loop import Algorithm
+from agents.algorithm import Algorithm
 from agents.networks import TanhGaussianPolicy, TwinQ, adam, polyak
 from agents.options import BATCH, DISCOUNT, LR, POLYAK, POSITIVE, WIDTH, option
 
@@ -80,8 +80,6 @@ class IQLearn(Algorithm):
         self.policy = TanhGaussianPolicy(obs_dim, act_dim, cfg.hidden)
         self.critic_opt = adam(self.critic.parameters(), lr=cfg.critic_lr)
         self.policy_opt = adam(self.policy.parameters(), lr=cfg.actor_lr)
-        self.modules = {"critic": self.critic, "critic_target": self.critic_target, "policy": self.policy,
-                        "critic_opt": self.critic_opt, "policy_opt": self.policy_opt}
         self.uses_offline = cfg.value_term == "value" or cfg.chi2_on == "all"
         self.batch_sizes = {"expert": cfg.batch_size, **({"offline": cfg.batch_size} if self.uses_offline else {})}
 

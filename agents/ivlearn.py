@@ -6,7 +6,8 @@ from dataclasses import dataclass
 import torch
 
 from agents.divergences import get_divergence
-from agents.loop import Algorithm, weighted_log_likelihood_loss
+from agents.algorithm import Algorithm
+from agents.losses import weighted_log_likelihood_loss
 from agents.networks import GaussianPolicy, ValueNet, adam
 from agents.options import BATCH, DISCOUNT, LR, POSITIVE, WIDTH, option
 
@@ -37,8 +38,6 @@ class DualV(Algorithm):
         self.policy = GaussianPolicy(obs_dim, act_dim, cfg.hidden)
         self.value_opt = adam(self.value.parameters(), lr=cfg.value_lr)
         self.policy_opt = adam(self.policy.parameters(), lr=cfg.policy_lr)
-        self.modules = {"value": self.value, "policy": self.policy,
-                        "value_opt": self.value_opt, "policy_opt": self.policy_opt}
 
     def step(self, loss_v: torch.Tensor, obs: torch.Tensor, actions: torch.Tensor,
              weights_of) -> tuple[torch.Tensor, torch.Tensor]:

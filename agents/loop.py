@@ -13,151 +13,39 @@ import contextlib
 import csv
 import dataclasses
 import difflib
-import os
 import shutil
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
-from torch import nn
 from tqdm import tqdm
 
 from agents import checkpoint as checkpoints
+from agents.algorithm import Algorithm
+from agents.compile import compile_losses
 from agents.data import TrainingData, prepare
 from agents.options import check_options, check_run_arguments
-from imitate_data import BATCH_KEYS
+from agents.registry import ALGORITHMS
+from imitate_data import ImitationDataset, atomic_file, atomic_torch_save, episode_returns
 
 EVAL_SEED_BASE = 10_000
-# Random ops in compiled code draw from torch's generator, as eager ones do, so that a seed
-# gives the same samples with and without compile=True (inductor has its own RNG otherwise).
-COMPILE_OPTIONS = {"fallback_random": True}
 
 
-class Algorithm:
-    """Base of every algorithm: a ``Config`` dataclass, ``batch_sizes``, ``update``, ``act``.
-
-    Subclasses register their modules and optimisers in ``self.modules`` (name -> object with
-    ``state_dict``) so that checkpoints hold all of them."""
-
-    Config: type
-    name: str
-    # Loss methods (pure: no backward, no optimiser) that ``train(compile=True)`` hands to
-    # torch.compile: at batch 256 on one core the eager update is dominated by per-op overhead.
-    compiled: tuple[str, ...] = ()
-    # Loss methods that differentiate one module's parameters only (name -> attribute of that
-    # module): compiled with their backward as one graph, see ``fused_backward``.
-    fused: dict[str, str] = {}
-    # Log keys drawn in the second panel of curve.png (value-learning health: Q and V scales, weights).
-    diagnostics: tuple[str, ...] = ()
-
-    def __init__(self, obs_dim: int, act_dim: int, cfg, total_steps: int):
-        self.cfg, self.total_steps = cfg, total_steps
-        self.modules: dict[str, object] = {}
-
-    batch_sizes: dict[str, int]
-    batch_keys: tuple[str, ...] = BATCH_KEYS  # the fields of the expert and offline batches it reads
-
-    @classmethod
-    def task_defaults(cls, task: str) -> dict:
-        """Config values for ``task`` that replace the dataclass defaults (before user options)."""
-        return {}
-
-    def update(self, batch: dict) -> dict[str, torch.Tensor]:
-        raise NotImplementedError
-
-    def act(self, obs: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
-
-    def state_dict(self) -> dict:
-        return {name: module.state_dict() for name, module in self.modules.items()}
-
-    def load_state_dict(self, state: dict) -> None:
-        for name, module in self.modules.items():
-            module.load_state_dict(state[name])
-
-
-class _PrecomputedGradients(torch.autograd.Function):
-    """A loss value whose backward hands out gradients computed with it (by ``fused_backward``)."""
-
-    @staticmethod
-    def forward(ctx, value: torch.Tensor, grads: tuple[torch.Tensor, ...], *params: torch.Tensor) -> torch.Tensor:
-        ctx.grads = grads
-        return value.detach().clone()
-
-    @staticmethod
-    def backward(ctx, grad_output: torch.Tensor):
-        grads, ctx.grads = ctx.grads, None  # released, so that autograd can take them over uncopied
-        if grad_output.item() != 1.0:  # loss.backward() seeds 1: no multiplications then
-            grads = tuple(grad * grad_output for grad in grads)
-        return (None, None, *grads)
-
-
-class _LossModule(nn.Module):
-    """``loss`` as the forward of a module that holds ``module``: what torch.func.functional_call
-    needs to run ``loss`` with ``module``'s parameters swapped for the ones being differentiated."""
-
-    def __init__(self, module: nn.Module, loss: Callable[..., torch.Tensor]):
-        super().__init__()
-        self.module, self.loss = module, loss
-
-    def forward(self, *args: torch.Tensor) -> torch.Tensor:
-        return self.loss(*args)
-
-
-def fused_backward(module: nn.Module, loss: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
-    """``loss(*tensors)``, a scalar that depends on ``module``'s parameters and on no other
-    trainable ones, as one compiled graph of its forward and backward (torch.func's
-    ``grad_and_value`` through torch.compile). It returns the same value, and ``backward()`` on
-    it gives the parameters the gradients autograd would. No autograd graph is recorded on the
-    way: a BC update at batch 256 took about a fifth less time than eager on one core here, and
-    5% less than with torch.compile of the loss alone."""
-    # Parameters keep their identity for the module's life (load_state_dict copies in place).
-    params = {name: p for name, p in module.named_parameters() if p.requires_grad}
-    holder = _LossModule(module, loss)
-
-    def loss_of(params: dict[str, torch.Tensor], *args: torch.Tensor) -> torch.Tensor:
-        return torch.func.functional_call(holder, {f"module.{name}": p for name, p in params.items()}, args)
-
-    value_and_grads = torch.compile(torch.func.grad_and_value(loss_of), options=COMPILE_OPTIONS)
-
-    def fused(*args: torch.Tensor) -> torch.Tensor:
-        grads, value = value_and_grads({name: p.detach() for name, p in params.items()}, *args)
-        return _PrecomputedGradients.apply(value, tuple(grads.values()), *params.values())
-
-    return fused
-
-
-def compile_losses(algorithm: Algorithm) -> None:
-    """Replace the algorithm's ``compiled`` loss methods by their torch.compile versions, and
-    its ``fused`` ones by ``fused_backward`` versions."""
-    for method in algorithm.compiled:
-        setattr(algorithm, method, torch.compile(getattr(algorithm, method), options=COMPILE_OPTIONS))
-    for method, module in algorithm.fused.items():
-        setattr(algorithm, method, fused_backward(getattr(algorithm, module), getattr(algorithm, method)))
-
-
-def make_config(algorithm: type[Algorithm], options: dict):
+def make_config(algorithm: type[Algorithm], options: dict) -> object:
     """``algorithm.Config(**options)`` after checking each option's name, type (from the
     annotations) and range (declared next to the field; see ``agents.options``)."""
     return algorithm.Config(**check_options(algorithm.Config, options, algorithm.name))
 
 
-def evaluate(algorithm: Algorithm, data: TrainingData, dataset, episodes: int,
+def evaluate(algorithm: Algorithm, data: TrainingData, dataset: ImitationDataset, episodes: int,
              seed_base: int = EVAL_SEED_BASE) -> np.ndarray:
     """Undiscounted returns of deterministic actions over ``episodes`` seeded episodes."""
-    env = data.wrap_env(dataset.make_env())
-    returns = np.zeros(episodes)
-    for k in range(episodes):
-        obs, _ = env.reset(seed=seed_base + k)
-        done = False
-        while not done:
-            with torch.no_grad():
-                action = algorithm.act(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
-            obs, reward, terminated, truncated, _ = env.step(np.clip(action, -1.0, 1.0))
-            returns[k] += reward
-            done = terminated or truncated
-    return returns
+    @torch.no_grad()
+    def act(obs: np.ndarray) -> np.ndarray:
+        return np.clip(algorithm.act(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy(), -1.0, 1.0)
+
+    with data.wrap_env(dataset.make_env()) as env:
+        return episode_returns(env, act, episodes, seed_base)
 
 
 def _plot(history: list[dict], path: Path, title: str, diagnostics: tuple[str, ...] = ()) -> None:
@@ -184,19 +72,16 @@ def _plot(history: list[dict], path: Path, title: str, diagnostics: tuple[str, .
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=100)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def _write_log(history: list[dict], path: Path) -> None:
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_file(path) as tmp, open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, list(history[0]))
         writer.writeheader()
         writer.writerows(history)
-    os.replace(tmp, path)
 
 
 class TensorBoardLog:
@@ -240,7 +125,7 @@ class TensorBoardLog:
 LOGS = ("csv", "tensorboard")
 
 
-def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 5000,
+def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, eval_every: int = 5000,
           eval_episodes: int = 10, out_dir: str | Path | None = None, resume: bool = False,
           progress: bool = True, device: str = "cpu", precision: str = "fp32", compile: bool = False,
           overwrite: bool = False, log: str = "csv", **options) -> list[dict]:
@@ -260,9 +145,6 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
     ``log="tensorboard"`` also writes every logged scalar as TensorBoard events in
     ``<out_dir>/tensorboard/`` (extra ``tensorboard``); ``log.csv`` and ``curve.png`` are written
     either way."""
-    from agents import ALGORITHMS
-    from imitate_data import atomic_torch_save
-
     if name not in ALGORITHMS:
         close = difflib.get_close_matches(name, ALGORITHMS, n=3, cutoff=0.4)
         raise ValueError(f"Unknown algorithm {name!r}"
@@ -344,9 +226,3 @@ def train(name: str, dataset, *, steps: int, seed: int = 0, eval_every: int = 50
     if board is not None:
         board.close()
     return history
-
-
-def weighted_log_likelihood_loss(policy: nn.Module, obs: torch.Tensor, actions: torch.Tensor,
-                                 weights: torch.Tensor) -> torch.Tensor:
-    """``-E[w log pi(a|s)]``: weighted behaviour cloning (Eq. 45, Appendix A.1.3 Method 1)."""
-    return -(weights.detach() * policy.log_prob(obs, actions)).mean()

@@ -1,12 +1,12 @@
 """Networks shared by every algorithm: MLPs, twin critics, and the two policy families."""
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
-from imitate_data.nn import FP32Linear, TwinQ, orthogonal_init  # noqa: F401  (shared with the zoo's SAC)
+# TwinQ and orthogonal_init are the zoo's SAC's too: the algorithms take every network from here.
+from imitate_data import (LOG_STD_MAX, LOG_STD_MIN, FP32Linear, TwinQ, gaussian_log_density,  # noqa: F401
+                          orthogonal_init, tanh_log_det)
 
 ACTION_EPS = 1e-5  # actions are clipped to +-(1 - eps) before atanh / log-probabilities
 
@@ -39,8 +39,9 @@ class ValueNet(nn.Module):
 
 
 class GaussianPolicy(nn.Module):
-    """Gaussian with a tanh-squashed mean and a state-independent log-std in [-5, 2]: the
-    policy of IQL and of the released ReCOIL code. Deterministic action: the mean."""
+    """Gaussian with a tanh-squashed mean and a state-independent log-std in [LOG_STD_MIN,
+    LOG_STD_MAX] = [-5, 2]: the policy of IQL and of the released ReCOIL code. Deterministic
+    action: the mean."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256):
         super().__init__()
@@ -50,16 +51,17 @@ class GaussianPolicy(nn.Module):
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         # The Normal density written out: torch.distributions' object costs ~10% of a BC step.
         mean = torch.tanh(self.net(obs).float())
-        log_std = self.log_std.clamp(-5.0, 2.0)
-        z = (actions - mean) * torch.exp(-log_std)
-        return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_std = self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        return gaussian_log_density((actions - mean) * torch.exp(-log_std), log_std).sum(-1)
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.net(obs).float())
 
 
 class TanhGaussianPolicy(nn.Module):
-    """Tanh-squashed Gaussian with state-dependent log-std (SAC, SMODICE's policy)."""
+    """Tanh-squashed Gaussian with state-dependent log-std (SAC, SMODICE's policy). Its density
+    is torch.distributions' ``Normal`` (whose rounding the recorded runs followed), corrected
+    for the tanh by ``tanh_log_det``."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256):
         super().__init__()
@@ -67,7 +69,7 @@ class TanhGaussianPolicy(nn.Module):
 
     def _mean_log_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.net(obs).float().chunk(2, -1)
-        return mean, log_std.clamp(-5.0, 2.0)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         mean, log_std = self._mean_log_std(obs)
@@ -81,8 +83,7 @@ class TanhGaussianPolicy(nn.Module):
         pre_tanh = mean + log_std.exp() * torch.randn_like(mean)
         action = torch.tanh(pre_tanh)
         normal = torch.distributions.Normal(mean, log_std.exp())
-        log_prob = (normal.log_prob(pre_tanh)
-                    - 2.0 * (math.log(2.0) - pre_tanh - nn.functional.softplus(-2.0 * pre_tanh))).sum(-1)
+        log_prob = (normal.log_prob(pre_tanh) - tanh_log_det(pre_tanh)).sum(-1)
         return action, log_prob
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:

@@ -37,8 +37,7 @@ class ORIL(DiscriminatorRewardAlgorithm):
     def __init__(self, obs_dim: int, act_dim: int, cfg: ORILConfig, total_steps: int):
         super().__init__(obs_dim, act_dim, cfg, total_steps)
         self.discriminator = Discriminator(obs_dim, act_dim, cfg)
-        self.td3 = TD3BC(obs_dim, act_dim, cfg)
-        self.modules = {"discriminator": self.discriminator, "td3bc": self.td3}
+        self.td3bc = TD3BC(obs_dim, act_dim, cfg)
         self.agent_batch_sizes = {"offline": cfg.batch_size}
 
     def critic_loss(self, offline: dict, reward: torch.Tensor) -> torch.Tensor:
@@ -46,13 +45,13 @@ class ORIL(DiscriminatorRewardAlgorithm):
         ``y = r + gamma (1 - done) min_j Q'_j(s', a~')`` with ``r`` the discriminator's reward
         (``oril_pytorch.py``, ``ORIL.train_step``)."""
         not_done = 1.0 - offline["terminals"].float()
-        target = reward + self.cfg.gamma * not_done * self.td3.target_q(offline["next_observations"]).min(0).values
-        q = self.td3.critic(offline["observations"], offline["actions"])
+        target = reward + self.cfg.gamma * not_done * self.td3bc.target_q(offline["next_observations"]).min(0).values
+        q = self.td3bc.critic(offline["observations"], offline["actions"])
         return (q - target).pow(2).mean(1).sum()
 
     def agent_update(self, batch: dict, reward: torch.Tensor) -> dict[str, torch.Tensor]:
         offline = batch["offline"]
-        return self.td3.update(self.critic_loss(offline, reward), offline["observations"], offline["actions"])
+        return self.td3bc.update(self.critic_loss(offline, reward), offline["observations"], offline["actions"])
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.td3.actor(obs)
+        return self.td3bc.actor(obs)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch.nn import functional as F
 
-from agents.loop import Algorithm
+from agents.algorithm import Algorithm
 from agents.td3bc import TD3BC, TD3BCConfig
 
 
@@ -41,8 +41,7 @@ class RCE(Algorithm):
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: RCEConfig, total_steps: int):
         super().__init__(obs_dim, act_dim, cfg, total_steps)
-        self.td3 = TD3BC(obs_dim, act_dim, cfg, q_value=torch.sigmoid)
-        self.modules = {"td3bc": self.td3}
+        self.td3bc = TD3BC(obs_dim, act_dim, cfg, q_value=torch.sigmoid)
         self.batch_sizes = {"offline": cfg.batch_size, "expert": cfg.batch_size}
 
     def critic_loss(self, offline: dict, success_obs: torch.Tensor) -> torch.Tensor:
@@ -50,12 +49,12 @@ class RCE(Algorithm):
         the two critics, each a weighted mean over the ``2 n`` pairs."""
         gamma, n = self.cfg.gamma, len(offline["observations"])
         with torch.no_grad():
-            c_next = torch.sigmoid(self.td3.target_q(offline["next_observations"])).min(0).values
+            c_next = torch.sigmoid(self.td3bc.target_q(offline["next_observations"])).min(0).values
             w = c_next / (1 - c_next + 1e-5)  # RCE Eq. 9; the 1e-5 is the released guard against C' = 1
             targets = torch.cat([gamma * w / (gamma * w + 1), torch.ones(n, device=w.device)])
             weights = torch.cat([1 + gamma * w, torch.full((n,), 1 - gamma, device=w.device)])
-            success_actions = self.td3.actor_target(success_obs)
-        logits = self.td3.critic(torch.cat([offline["observations"], success_obs]),
+            success_actions = self.td3bc.actor_target(success_obs)
+        logits = self.td3bc.critic(torch.cat([offline["observations"], success_obs]),
                                  torch.cat([offline["actions"], success_actions]))
         bce = F.binary_cross_entropy_with_logits(logits, targets.expand_as(logits), reduction="none")
         return (weights * bce).mean(1).sum()
@@ -63,7 +62,7 @@ class RCE(Algorithm):
     def update(self, batch: dict) -> dict[str, torch.Tensor]:
         offline = batch["offline"]
         loss = self.critic_loss(offline, batch["expert"]["observations"])
-        return self.td3.update(loss, offline["observations"], offline["actions"])
+        return self.td3bc.update(loss, offline["observations"], offline["actions"])
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.td3.actor(obs)
+        return self.td3bc.actor(obs)

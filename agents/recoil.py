@@ -18,7 +18,8 @@ import torch
 
 from agents.divergences import get_divergence
 from agents.ivlearn import DualV
-from agents.loop import Algorithm, weighted_log_likelihood_loss
+from agents.algorithm import Algorithm
+from agents.losses import weighted_log_likelihood_loss
 from agents.networks import GaussianPolicy, TwinQ, ValueNet, adam, orthogonal_init, polyak
 
 
@@ -128,20 +129,21 @@ class ReCOIL(Algorithm):
     def __init__(self, obs_dim: int, act_dim: int, cfg: ReCOILConfig, total_steps: int):
         super().__init__(obs_dim, act_dim, cfg, total_steps)
         self.rkl = get_divergence("reverse_kl")
-        self.value = ValueNet(obs_dim, cfg.hidden, layernorm=cfg.layernorm)
-        self.critic = TwinQ(obs_dim, act_dim, cfg.hidden)
-        self.policy = GaussianPolicy(obs_dim, act_dim, cfg.hidden)
+        value = ValueNet(obs_dim, cfg.hidden, layernorm=cfg.layernorm)
+        critic = TwinQ(obs_dim, act_dim, cfg.hidden)
+        policy = GaussianPolicy(obs_dim, act_dim, cfg.hidden)
         if cfg.orthogonal_init:
-            for module in (self.value, self.critic, self.policy):
+            for module in (value, critic, policy):
                 orthogonal_init(module)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        # Made in the order above (it fixes the initial weights), assigned in the order of the
+        # checkpoints' keys (agents.algorithm): value, critic and its target, policy.
+        self.value, self.critic = value, critic
+        self.critic_target = copy.deepcopy(critic).requires_grad_(False)
+        self.policy = policy
         self.value_opt = adam(self.value.parameters(), lr=cfg.lr)
         self.critic_opt = adam(self.critic.parameters(), lr=cfg.lr)
         self.policy_opt = adam(self.policy.parameters(), lr=cfg.lr)
         self.policy_schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.policy_opt, max(total_steps, 1))
-        self.modules = {"value": self.value, "critic": self.critic, "critic_target": self.critic_target,
-                        "policy": self.policy, "value_opt": self.value_opt, "critic_opt": self.critic_opt,
-                        "policy_opt": self.policy_opt, "policy_schedule": self.policy_schedule}
         self.batch_sizes = {"offline": cfg.batch_size, "expert": cfg.batch_size}
 
     @classmethod

@@ -39,7 +39,7 @@ from torch import nn
 
 from agents.discriminator import Discriminator, DiscriminatorOptions, DiscriminatorRewardAlgorithm
 from agents.divergences import get_divergence
-from agents.loop import weighted_log_likelihood_loss
+from agents.losses import weighted_log_likelihood_loss
 from agents.networks import TanhGaussianPolicy, ValueNet, adam
 
 CHI2_TEMPERATURE = 0.5  # SMODICE's f(t) = (t - 1)^2 / 2 is Table 2's Pearson f at temperature 1/2
@@ -80,9 +80,6 @@ class SMODICE(DiscriminatorRewardAlgorithm):
         self.value_opt = adam(self.value.parameters(), lr=cfg.value_lr, weight_decay=cfg.value_weight_decay)
         self.policy_opt = adam(self.policy.parameters(), lr=cfg.policy_lr)
         self.entropy_opt = adam(self.entropy.parameters(), lr=cfg.entropy_lr)
-        self.modules = {"discriminator": self.discriminator, "value": self.value, "policy": self.policy,
-                        "entropy": self.entropy, "value_opt": self.value_opt, "policy_opt": self.policy_opt,
-                        "entropy_opt": self.entropy_opt}
         self.agent_batch_sizes = {"offline": cfg.batch_size, "initial": cfg.batch_size}
 
     def residual(self, offline: dict, reward: torch.Tensor, v: torch.Tensor, v_next: torch.Tensor) -> torch.Tensor:

@@ -26,15 +26,20 @@ import re
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from imitate_data import DatasetError, DatasetSizes, list_datasets, load_dataset
+from agents.cli import options_of
+from agents.data import prepare
+from agents.loop import evaluate, make_config, train
+from agents.registry import ALGORITHMS
+from agents.table import write_table
+from imitate_data import DatasetError, DatasetSizes, atomic_write_text, list_datasets, load_dataset
 
 RUNS_ROOT = Path("runs") / "sweep"  # checkpoints and logs: not committed (runs/ is gitignored)
 RESULTS_ROOT = Path("results") / "runs"  # one JSON per finished run: committed
@@ -99,14 +104,9 @@ class Run:
         return json.loads(json.dumps(spec))  # tuples -> lists, as they read back from a file
 
 
-def write_json(obj, path: Path) -> None:
-    """Atomic: a temporary file in the same folder, then os.replace (never a half-written file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=path.parent, prefix=f".{path.name}.", suffix=".tmp",
-                                     delete=False) as f:
-        json.dump(obj, f, indent=1)
-        f.write("\n")
-    os.replace(f.name, path)
+def write_json(obj: object, path: Path) -> None:
+    """``obj`` as indented JSON, written atomically (never a half-written file)."""
+    atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
 
 
 def _read_json(path: Path):
@@ -180,12 +180,6 @@ def _report_progress(run: Run, after_step: int, stop: threading.Event, every: fl
 def final_evaluation(run: Run, dataset, episodes: int, seed_base: int = FINAL_SEED_BASE) -> np.ndarray:
     """Returns of the run's checkpointed policy over ``episodes`` seeded episodes, with the loop's
     own ``evaluate`` and the algorithm rebuilt as ``train`` builds it."""
-    import torch
-
-    from agents import ALGORITHMS
-    from agents.data import prepare
-    from agents.loop import evaluate
-
     algorithm_cls = ALGORITHMS[run.algorithm]
     state = torch.load(run.run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
     cfg = algorithm_cls.Config(**state["config"])  # as trained: task defaults and --set included
@@ -201,10 +195,6 @@ def execute(run: Run) -> dict:
     The body of every sweep task, and callable in-process. Idempotent: rerun after any
     interruption it continues from the checkpoint, and the final evaluation is kept in the run
     folder once made."""
-    import torch
-
-    from agents.loop import train
-
     torch.set_num_threads(1)  # one task, one core: Ray reserves num_cpus=1 per task
     start = time.perf_counter()
     problem = conflict(run)
@@ -406,9 +396,6 @@ def _choose(given: list[str], universe: list[str], what: str) -> list[str]:
 def plan(algorithms: list[str], datasets: list[str], seeds: list[int], steps: int, **settings) -> list[Run]:
     """The runs of a sweep (``settings``: the other fields of ``Run``), checked before anything
     starts: names, --set options, protocol."""
-    from agents import ALGORITHMS
-    from agents.loop import make_config
-
     algorithms = _choose(algorithms, list(ALGORITHMS), "algorithm")
     datasets = _choose(datasets, list_datasets(), "dataset")
     first = Run(algorithms[0], datasets[0], seeds[0], steps, **settings)
@@ -476,12 +463,10 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "run":
-            from agents.cli import _options
-
             _import_ray()  # before anything else: one line naming the extra
             runs = plan(args.algorithms, args.datasets, args.seeds, args.steps, eval_every=args.eval_every,
                         eval_episodes=args.eval_episodes, final_episodes=args.final_episodes,
-                        precision=args.precision, compile=args.compile, options=_options(args.options),
+                        precision=args.precision, compile=args.compile, options=options_of(args.options),
                         sizes=DatasetSizes.parse(args.sizes), runs_root=args.runs.resolve(),
                         results_root=args.results.resolve())
             try:
@@ -509,8 +494,6 @@ def main(argv: list[str] | None = None) -> int:
             counts = {s: sum(1 for st in states if st[0] == s) for s in ("done", "running", "missing")}
             print(", ".join(f"{n} {s}" for s, n in counts.items()))
             return 0
-        from agents.table import write_table
-
         md, png = write_table(args.results, args.out, steps=args.steps, algorithms=args.algorithms,
                               datasets=args.datasets)
         print(md.read_text())

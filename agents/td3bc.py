@@ -16,6 +16,7 @@ from typing import Callable
 import torch
 from torch.nn import functional as F
 
+from agents.algorithm import Stateful
 from agents.networks import DeterministicActor, TwinQ, adam, polyak
 from agents.options import BATCH, DISCOUNT, LR, NON_NEGATIVE, POLYAK, POSITIVE, WIDTH, option
 
@@ -40,10 +41,12 @@ class TD3BCConfig:
     absorbing: bool = True
 
 
-class TD3BC:
+class TD3BC(Stateful):
     """The TD3+BC networks and steps. ``q_value`` maps the critic's raw output to the value the
     actor maximises (identity for a regression critic, ``torch.sigmoid`` for RCE's classifier
     critics, whose raw outputs are logits)."""
+
+    state_values = ("iterations", "last_actor_loss")
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: TD3BCConfig,
                  q_value: Callable[[torch.Tensor], torch.Tensor] = lambda q: q):
@@ -89,14 +92,3 @@ class TD3BC:
             polyak(self.actor_target, self.actor, cfg.tau)
             self.last_actor_loss = actor_loss.detach()
         return {"critic_loss": critic_loss.detach(), "actor_loss": self.last_actor_loss}
-
-    def state_dict(self) -> dict:
-        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
-                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "iterations": self.iterations, "last_actor_loss": self.last_actor_loss}
-
-    def load_state_dict(self, state: dict) -> None:
-        for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
-            getattr(self, name).load_state_dict(state[name])
-        self.iterations, self.last_actor_loss = state["iterations"], state["last_actor_loss"]

@@ -30,7 +30,8 @@ import torch
 
 from agents import ALGORITHMS
 from agents.data import prepare, transform
-from agents.loop import compile_losses, make_config
+from agents.compile import compile_losses
+from agents.loop import make_config
 
 
 def small_dataset():

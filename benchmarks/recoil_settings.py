@@ -27,7 +27,7 @@ import torch
 from tqdm import tqdm
 
 from agents.data import prepare
-from agents.loop import compile_losses
+from agents.compile import compile_losses
 from agents.recoil import TEMPERATURES, ReCOIL, critic_diverged
 from agents.sweep import write_json
 from imitate_data import atomic_torch_save, load_dataset

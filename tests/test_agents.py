@@ -9,7 +9,7 @@ import torch
 
 from agents import ALGORITHMS, train
 from agents.cli import main as train_cli
-from agents.loop import fused_backward
+from agents.compile import fused_backward
 from agents.networks import GaussianPolicy
 from agents.recoil import recoil_extraction_weights
 from conftest import SMALL

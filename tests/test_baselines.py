@@ -94,12 +94,12 @@ def test_rce_loss_is_the_released_bce_on_sigmoid_critics(small_dataset):
     ours = rce.critic_loss(offline, success)
     torch.manual_seed(1)  # the same target-policy noise
     with torch.no_grad():
-        q_next = torch.sigmoid(rce.td3.target_q(offline["next_observations"])).min(0).values
+        q_next = torch.sigmoid(rce.td3bc.target_q(offline["next_observations"])).min(0).values
         w = q_next / (1 - q_next + 1e-5)
         targets = torch.cat([0.99 * w / (0.99 * w + 1), torch.ones(32)])
         weights = torch.cat([1 + 0.99 * w, 0.01 * torch.ones(32)])
-        q1, q2 = torch.sigmoid(rce.td3.critic(torch.cat([offline["observations"], success]),
-                                              torch.cat([offline["actions"], rce.td3.actor_target(success)])))
+        q1, q2 = torch.sigmoid(rce.td3bc.critic(torch.cat([offline["observations"], success]),
+                                              torch.cat([offline["actions"], rce.td3bc.actor_target(success)])))
     released = F.binary_cross_entropy(q1, targets, weight=weights) + F.binary_cross_entropy(q2, targets, weight=weights)
     torch.testing.assert_close(ours.detach(), released, rtol=1e-5, atol=1e-6)
 
@@ -212,7 +212,7 @@ def test_bad_baseline_options_fail_clearly(small_dataset):
 def test_td3bc_actor_and_targets_step_every_policy_freq_updates(small_dataset):
     rce, data = build("rce", small_dataset, batch_size=16, policy_freq=3)
     g = torch.Generator().manual_seed(0)
-    snapshot = lambda: [p.clone() for m in (rce.td3.actor, rce.td3.actor_target, rce.td3.critic_target)
+    snapshot = lambda: [p.clone() for m in (rce.td3bc.actor, rce.td3bc.actor_target, rce.td3bc.critic_target)
                         for p in m.parameters()]
     before = snapshot()
     for step in range(1, 4):
