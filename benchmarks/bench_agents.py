@@ -38,7 +38,7 @@ def small_dataset():
     from imitate_data import DatasetSizes, load_dataset
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from conftest import make_zoo
+    from helpers import make_zoo
 
     root = Path(tempfile.mkdtemp())
     make_zoo(root / "zoo")

@@ -4,7 +4,7 @@ Ray's own cost per task (start-up, scheduling), measured side by side in one run
     python benchmarks/bench_sweep.py [--runs 4] [--steps 2000]
 
 The runs: ``bc`` with seeds 0..runs-1 on a small hopper-random+expert variant built from a
-throwaway zoo in a temporary Minari root (tests/conftest.py's; the cost of an update does not
+throwaway zoo in a temporary Minari root (tests/helpers.py's; the cost of an update does not
 depend on the data), evaluated every steps/4 over 5 episodes, final evaluation over 10. First
 the in-process reference (``agents.sweep.run_in_process``, in this process with torch imported
 and the data loaded: its best case), then ``agents.sweep.run_sweep`` from a fresh local
@@ -35,7 +35,7 @@ def main() -> None:
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
     sys.path.insert(0, str(ROOT / "tests"))
-    from conftest import SMALL, make_zoo
+    from helpers import SMALL, make_zoo
 
     make_zoo(tmp / "zoo")
     # Before Ray starts: its workers inherit the environment, so they find the same data.

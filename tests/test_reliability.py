@@ -16,14 +16,13 @@ import numpy as np
 import pytest
 from gymnasium.envs.registration import EnvSpec, WrapperSpec
 
-from conftest import SMALL
+from helpers import SMALL, box, episodes, make_d4rl, write_minari
 from imitate_data import DatasetError, DatasetSizes, load_dataset, storage
 from imitate_data.cli import main as data_cli
 from imitate_data.export import export_d4rl, export_minari
 from imitate_data.envs import EnvironmentRefused, make_dataset_env
 from imitate_data.registry import parse_name, source_id
 from imitate_data.verify import verify, verify_minari_dataset
-from test_importers import box, episodes, make_d4rl, write_minari
 
 SIZES = ",".join(f"{k}={v}" for k, v in SMALL.__dict__.items())
 COMP = parse_name("hopper-random+expert")

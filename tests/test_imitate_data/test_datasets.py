@@ -13,7 +13,7 @@ import minari
 import numpy as np
 import pytest
 
-from conftest import SMALL
+from helpers import SMALL
 from imitate_data import DatasetError, DatasetSizes, list_datasets, load_dataset
 from imitate_data import storage
 from imitate_data.sources import zoo
@@ -409,7 +409,7 @@ def test_truncated_hdf5_names_the_file(private_copy):
 
 
 def test_dataset_from_another_zoo_is_refused(private_copy, tmp_path, monkeypatch):
-    from conftest import make_zoo
+    from helpers import make_zoo
 
     make_zoo(tmp_path / "zoo2", seed=1)
     monkeypatch.setenv("IMITATE_DATA_ZOO", str(tmp_path / "zoo2"))

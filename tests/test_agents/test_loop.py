@@ -7,7 +7,7 @@ import pytest
 
 from agents import ALGORITHMS, train
 from agents.cli import main as train_cli
-from conftest import SMALL
+from helpers import SMALL, killed_at_update
 
 SIZES_ARG = ",".join(f"{k}={v}" for k, v in SMALL.__dict__.items())
 KWARGS = dict(steps=40, eval_every=20, eval_episodes=1, progress=False, seed=1)
@@ -45,19 +45,8 @@ def test_tensorboard_gets_every_logged_scalar_and_the_csv_stays_identical(name, 
 
 def test_tensorboard_resume_has_each_step_once(small_dataset, tmp_path, monkeypatch):
     pytest.importorskip("tensorboard")
-    original = ALGORITHMS["bc"].update
-    calls = {"n": 0}
-
-    def interrupted(self, batch):
-        calls["n"] += 1
-        if calls["n"] == 30:
-            raise KeyboardInterrupt
-        return original(self, batch)
-
-    monkeypatch.setattr(ALGORITHMS["bc"], "update", interrupted)
-    with pytest.raises(KeyboardInterrupt):
+    with killed_at_update(monkeypatch, ALGORITHMS["bc"], 30), pytest.raises(KeyboardInterrupt):
         train("bc", small_dataset, out_dir=tmp_path, log="tensorboard", **KWARGS)
-    monkeypatch.setattr(ALGORITHMS["bc"], "update", original)
     history = train("bc", small_dataset, out_dir=tmp_path, log="tensorboard", resume=True, **KWARGS)
     scalars = read_events(tmp_path / "tensorboard")
     assert [step for step, _ in scalars["eval/normalized_score"]] == [20, 40]

@@ -7,7 +7,7 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import SMALL
+from helpers import SMALL
 from imitate_data import load_dataset
 from imitate_data import DatasetSizes
 from imitate_data.cli import main

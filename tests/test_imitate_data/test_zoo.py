@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from imitate_data import policies
+from imitate_data.files import sha256_file
 from imitate_data.zoo import ship as ship_module
 from imitate_data.zoo.train import main as train_main
 
@@ -80,7 +81,7 @@ def test_ship_picks_expert_and_medium_and_hashes_them(tmp_path, monkeypatch):
     assert "fraction_of_expert" in entry["medium"] and entry["training"]["env_steps_trained"] == 800  # last evaluation
     manifest = json.loads((zoo / "zoo.json").read_text())
     for level in ("expert", "medium"):
-        assert manifest["hopper"][level]["sha256"] == policies.sha256_file(zoo / "hopper" / f"{level}.pt")
+        assert manifest["hopper"][level]["sha256"] == sha256_file(zoo / "hopper" / f"{level}.pt")
     ship_module.plot_curve(run / "log.csv", "hopper", entry, tmp_path / "curve.png")
     assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     monkeypatch.setenv("IMITATE_DATA_ZOO", str(zoo))
@@ -109,7 +110,7 @@ SHIPPED = [(task, level) for task, entry in json.loads(
 def test_shipped_checkpoint_loads_matches_its_hash_and_acts(task, level, monkeypatch):
     monkeypatch.delenv("IMITATE_DATA_ZOO")
     entry = policies.zoo_manifest()[task][level]
-    assert policies.sha256_file(policies.checkpoint_path(task, level)) == entry["sha256"]
+    assert sha256_file(policies.checkpoint_path(task, level)) == entry["sha256"]
     policy = policies.load_policy(task, level)  # weights_only load + hash check
     from imitate_data.registry import env_id
 

@@ -17,7 +17,7 @@ from agents import ALGORITHMS
 from agents.loop import EVAL_SEED_BASE
 from agents.sweep import final_evaluation, main, plan, run_sweep
 from agents.table import paper_scores
-from conftest import SMALL
+from helpers import SMALL
 from imitate_data import list_datasets
 
 ray = pytest.importorskip("ray")  # the `test` extra installs it; without it only these tests skip

@@ -15,9 +15,7 @@ import minari
 import numpy as np
 import pytest
 from gymnasium.envs.registration import EnvSpec
-from minari.data_collector.episode_buffer import EpisodeBuffer
-from minari.dataset.minari_storage import MinariStorage
-
+from helpers import box, episodes, make_d4rl, write_minari
 from imitate_data import DatasetError, list_datasets, load_dataset, robotics_datasets, storage
 from imitate_data.envs import EnvironmentUnavailable, make_env
 from imitate_data.export import export_d4rl, export_minari
@@ -31,36 +29,6 @@ HAS_ROBOTICS = importlib.util.find_spec("gymnasium_robotics") is not None
 
 
 # --- files in D4RL's layout --------------------------------------------------------------------
-
-def make_d4rl(path: Path, obs_dim: int, act_dim: int, lengths: list[int], ends: list[str], tail: int = 0,
-              next_observations: bool = True, seed: int = 0) -> list[tuple[int, int, str | None]]:
-    """A D4RL -v2 file (observations, actions, rewards, terminals, timeouts, next_observations,
-    infos/..., metadata/...): trajectories of ``lengths`` ending as ``ends`` says, then ``tail``
-    rows cut by the end of the file, as D4RL's generator left its last trajectory. Returns
-    (first row, length, end) per trajectory."""
-    rng = np.random.default_rng(seed)
-    cols = {k: [] for k in ("observations", "next_observations", "actions", "rewards", "terminals", "timeouts")}
-    layout, row = [], 0
-    for length, end in list(zip(lengths, ends)) + ([(tail, None)] if tail else []):
-        obs = rng.normal(size=(length + 1, obs_dim)).astype(np.float32).cumsum(0)
-        cols["observations"].append(obs[:-1])
-        cols["next_observations"].append(obs[1:])
-        cols["actions"].append(rng.uniform(-1, 1, (length, act_dim)).astype(np.float32))
-        cols["rewards"].append(rng.normal(size=length).astype(np.float32))
-        cols["terminals"].append(np.arange(length) == length - 1 if end == "terminal" else np.zeros(length, bool))
-        cols["timeouts"].append(np.arange(length) == length - 1 if end == "timeout" else np.zeros(length, bool))
-        layout.append((row, length, end))
-        row += length
-    with h5py.File(path, "w") as f:
-        for key, parts in cols.items():
-            if key != "next_observations" or next_observations:
-                f.create_dataset(key, data=np.concatenate(parts))
-        f["infos/qpos"] = np.zeros((row, 6), np.float32)
-        f["infos/qvel"] = np.zeros((row, 6), np.float32)
-        f["infos/action_log_probs"] = np.zeros(row, np.float32)
-        f["metadata/algorithm"] = np.bytes_("SAC")
-    return layout
-
 
 def kept_rows(layout) -> np.ndarray:
     """The file rows a protocol import keeps: all but the last of trajectories without a termination."""
@@ -315,33 +283,6 @@ def test_minari_export_is_standalone(d4rl_dataset, tmp_path, monkeypatch):
 
 
 # --- Minari datasets -------------------------------------------------------------------------
-
-def box(dim: int, bound: float = np.inf) -> gym.spaces.Box:
-    return gym.spaces.Box(-bound, bound, (dim,), np.float64)
-
-
-def write_minari(dataset_id: str, episodes: list[dict], obs_space, act_space, spec: EnvSpec | None, **metadata) -> None:
-    """A dataset in Minari's own layout, written by Minari's storage (as its ports were)."""
-    data = storage.dataset_path(dataset_id) / "data"
-    data.parent.mkdir(parents=True)
-    store = MinariStorage.new(data, observation_space=obs_space, action_space=act_space, env_spec=spec)
-    store.update_episodes([EpisodeBuffer(id=i, seed=100 + i, **e) for i, e in enumerate(episodes)])
-    store.update_metadata({"dataset_id": dataset_id, "minari_version": minari.__version__, **metadata})
-
-
-def episodes(rng, n: int, steps: int, obs_dim: int, act_dim: int, end: str = "truncations",
-             state_key: str | None = None) -> list[dict]:
-    out = []
-    for _ in range(n):
-        obs = rng.normal(size=(steps + 1, obs_dim))
-        if state_key is not None:  # a Dict observation, as FrankaKitchen-v1's
-            obs = {state_key: obs, "achieved_goal": {"kettle": rng.normal(size=(steps + 1, 7))}}
-        episode = {"observations": obs, "actions": rng.uniform(-1, 1, (steps, act_dim)), "rewards": rng.normal(size=steps),
-                   "terminations": np.zeros(steps, bool), "truncations": np.zeros(steps, bool), "infos": {}}
-        episode[end][-1] = True
-        out.append(episode)
-    return out
-
 
 def test_minari_mujoco_with_measured_reference_scores(fresh_root):
     rng = np.random.default_rng(0)

@@ -12,7 +12,7 @@ from agents.cli import main as train_cli
 from agents.compile import fused_backward
 from agents.networks import GaussianPolicy
 from agents.recoil import recoil_extraction_weights
-from conftest import SMALL
+from helpers import SMALL, killed_at_update
 
 FAST = {"recoil": {"batch_size": 128},
         "recoil-eq15": {"batch_size": 128, "policy_lr": 1e-3},
@@ -52,19 +52,8 @@ def test_recoil_eq15_beats_bc_all_on_a_mostly_random_mixture(small_dataset):
 def test_resume_reproduces_the_uninterrupted_curve(name, small_dataset, tmp_path, monkeypatch):
     kwargs = dict(steps=60, eval_every=20, eval_episodes=1, progress=False, seed=3, **FAST[name])
     whole = train(name, small_dataset, out_dir=tmp_path / "whole", **kwargs)
-    original = ALGORITHMS[name].update
-    calls = {"n": 0}
-
-    def interrupted(self, batch):
-        calls["n"] += 1
-        if calls["n"] == 50:
-            raise KeyboardInterrupt
-        return original(self, batch)
-
-    monkeypatch.setattr(ALGORITHMS[name], "update", interrupted)
-    with pytest.raises(KeyboardInterrupt):
+    with killed_at_update(monkeypatch, ALGORITHMS[name], 50), pytest.raises(KeyboardInterrupt):
         train(name, small_dataset, out_dir=tmp_path / "split", **kwargs)
-    monkeypatch.setattr(ALGORITHMS[name], "update", original)
     resumed = train(name, small_dataset, out_dir=tmp_path / "split", resume=True, **kwargs)
     assert resumed == whole
     assert (tmp_path / "split" / "log.csv").exists() and (tmp_path / "split" / "curve.png").exists()

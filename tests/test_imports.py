@@ -1,0 +1,125 @@
+"""The import graph of both packages, read from the source with ``ast`` (every import statement
+at any depth: inside functions and ``if TYPE_CHECKING:`` too, since each is a dependency): no
+circles, ``imitate_data`` never imports ``agents``, and ``agents`` reads ``imitate_data`` only
+through its face, the names of ``imitate_data.__all__``."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("imitate_data", "agents")
+
+
+def modules() -> dict[str, Path]:
+    """Dotted module name -> file, for every module of the packages (a package is its ``__init__``)."""
+    found = {}
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            found[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return found
+
+
+def imports(name: str, path: Path, known: dict[str, Path]) -> list[tuple[str, list[str]]]:
+    """(module imported, names taken from it) for each import of ``name`` that names one of ``known``:
+    ``from a import b`` counts as importing ``a.b`` where that is a module, else ``a``."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                target = alias.name
+                while target and target not in known:  # import a.b.c names the deepest module it reaches
+                    target = target.rpartition(".")[0]
+                if target:
+                    out.append((target, []))
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join(anchor + ([base] if base else []))
+            for alias in node.names:
+                if f"{base}.{alias.name}" in known:
+                    out.append((f"{base}.{alias.name}", []))
+                elif base in known:
+                    out.append((base, [alias.name]))
+    return out
+
+
+def graph() -> dict[str, dict[str, list[str]]]:
+    """module -> {imported module: names taken from it}."""
+    known = modules()
+    edges: dict[str, dict[str, list[str]]] = {}
+    for name, path in known.items():
+        edges[name] = {}
+        for target, names in imports(name, path, known):
+            if target != name:
+                edges[name].setdefault(target, []).extend(names)
+    return edges
+
+
+def cycle(edges: dict[str, dict[str, list[str]]]) -> list[str] | None:
+    """One circle of the graph (its modules, the first repeated at the end), or None."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        path.append(node)
+        for nxt in edges.get(node, {}):
+            if state.get(nxt) == 1:
+                return path[path.index(nxt):] + [nxt]
+            if nxt not in state and (found := visit(nxt)) is not None:
+                return found
+        path.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(edges):
+        if node not in state and (found := visit(node)) is not None:
+            return found
+    return None
+
+
+def public_names() -> set[str]:
+    tree = ast.parse((ROOT / "imitate_data" / "__init__.py").read_text())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "__all__" for t in node.targets):
+            return set(ast.literal_eval(node.value))
+    raise AssertionError("imitate_data/__init__.py defines no __all__")
+
+
+def test_the_import_graph_has_no_circles():
+    assert cycle(graph()) is None, f"import circle: {' -> '.join(cycle(graph()))}"
+
+
+def test_imitate_data_never_imports_agents():
+    wrong = {name: sorted(t for t in targets if t.split(".")[0] == "agents")
+             for name, targets in graph().items() if name.split(".")[0] == "imitate_data"}
+    assert {name: t for name, t in wrong.items() if t} == {}
+
+
+def test_agents_reads_imitate_data_only_through_its_public_names():
+    public = public_names()
+    wrong = []
+    for name, targets in graph().items():
+        if name.split(".")[0] != "agents":
+            continue
+        for target, names in targets.items():
+            if target.split(".")[0] != "imitate_data":
+                continue
+            if target != "imitate_data":
+                wrong.append(f"{name} imports {target}")
+            wrong += [f"{name} imports imitate_data.{n}, not in __all__" for n in names if n not in public]
+    assert wrong == []
+
+
+def test_the_graph_sees_what_it_checks():
+    """The reader itself: it finds the packages' modules and edges it must (a reader that saw
+    nothing would pass the tests above)."""
+    edges = graph()
+    assert "imitate_data.sources.zoo" in edges and "agents.loop" in edges
+    assert "imitate_data.storage" in edges["imitate_data.compose"]
+    assert edges["agents.loop"]["imitate_data"]  # names taken from the face
+    assert cycle({"a": {"b": []}, "b": {"c": []}, "c": {"a": []}}) == ["a", "b", "c", "a"]
