@@ -9,6 +9,25 @@ float32, torch's default Adam), same networks, same update code and batch.
 Where d3rlpy is installed it first times d3rlpy's BC and TD3PlusBC beside ours (``bc``, and
 ``oril``, whose core is TD3+BC) on the same split and batch size (``d3rlpy_peers``).
 
+The last four columns: the update's useful matmul FLOPs (``FlopCounterMode``, forward and
+backward, from the layer shapes), the rate ours achieves on them, a bf16 ``[2048, 256] @ [256,
+256]`` matmul measured in the same rounds on the same core, and the fraction of that rate.
+
+What dominates (``torch.profiler``, 10 compiled bf16 recoil updates on hopper, one core, the
+other busy; per-op self time): the matmul kernels, about half of the update (baddbmm 16%, mm
+12%, addmm 12%, bmm 9%), run at about 130 GFLOP/s on 3.9 GFLOP while a plain bf16 matmul does
+550-700 at the same moment; inductor's pointwise kernels about 25%; casts (``aten::copy_``)
+6%; the three Adam steps 6%; dynamo guards and AOT wrappers 5%. The matmuls are slow for their
+shapes, measured one by one: the input layers have K = obs + act (14 on hopper) and run at 65-80
+GFLOP/s; the twin critics' float32 N = 1 head through ``baddbmm`` takes about 1.4 ms per call
+against about 0.1 ms per member through ``addmm``; ``baddbmm``'s bias costs 1.4x a ``bmm``; and
+the ensemble's weight gradient (``bmm`` on a transposed input) runs at half a plain matmul's
+rate. Tried and reverted (quiet core): one compiled graph per loss with its backward
+(``fused_backward``) 0.92x; the narrow float32 heads as product-and-sum 1.00x; float32 input
+layers 0.33x; the twin head as ``addmm`` per member 0.97x (compiled, 7 interleaved rounds in one
+process against the current code). No change that alters the updates' numbers was kept once the Table 1 campaign
+started (its runs resume from checkpoints and must stay one curve).
+
 Measured on a small hopper-random+expert variant built from a throwaway zoo in a temporary
 Minari root (the data's content does not change the cost of an update). Interleaved rounds
 (reference, then ours); the rates are medians over rounds and the ratio is the median of the
@@ -31,7 +50,7 @@ import torch
 from agents import ALGORITHMS
 from agents.data import prepare, transform
 from agents.compile import compile_losses
-from agents.loop import make_config
+from agents.loop import make_config, update_precision
 
 
 def small_dataset():
@@ -52,9 +71,37 @@ def ours(algorithm, data, updates: int, generator, autocast: bool = True) -> flo
     start = time.perf_counter()
     for _ in range(updates):
         batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        with update_precision("cpu", "bf16" if autocast else "fp32"):
             algorithm.update(batch)
     return updates / (time.perf_counter() - start)
+
+
+def useful_flops(algorithm, data, generator) -> int:
+    """Matmul FLOPs of one update, forward and backward, counted by ``FlopCounterMode`` from the
+    shapes of the mm/addmm/bmm/baddbmm calls it makes (2 m n k each); pointwise work is not
+    counted. Measured on an eager fp32 update of ``algorithm`` (the counts do not depend on
+    precision or compilation)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
+    with FlopCounterMode(display=False) as counter:
+        algorithm.update(batch)
+    return counter.get_total_flops()
+
+
+def bf16_matmul_rate(seconds: float = 0.3, rows: int = 2048, width: int = 256) -> float:
+    """FLOP/s of a bf16 ``[rows, width] @ [width, width]`` matmul on this thread and core: the
+    AMX rate that the updates' useful work is measured against."""
+    a = torch.randn(rows, width, dtype=torch.bfloat16)
+    b = torch.randn(width, width, dtype=torch.bfloat16)
+    for _ in range(10):
+        a @ b
+    n, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for _ in range(20):
+            a @ b
+        n += 20
+    return 2 * rows * width * width * n / (time.perf_counter() - start)
 
 
 def as_corl(algorithm) -> None:
@@ -150,7 +197,8 @@ def main() -> None:
     elif not args.no_d3rlpy:
         print("d3rlpy is not installed: no peer ratios (pip install 'imitate-data[d3rlpy]' in its own environment, "
               "see README 'Use with other libraries')")
-    print(f"{'algorithm':18s} {'batch':>16s} {'reference/s':>12s} {'ours/s':>8s} {'ratio':>6s}")
+    print(f"{'algorithm':18s} {'batch':>16s} {'reference/s':>12s} {'ours/s':>8s} {'ratio':>6s} "
+          f"{'GFLOP/upd':>9s} {'GFLOP/s':>8s} {'bf16 mm GFLOP/s':>15s} {'of bf16':>7s}")
     for name in args.algorithms:
         cls = ALGORITHMS[name]
         # Discriminator-based methods: time the agent's update, not the pretraining phase.
@@ -164,13 +212,18 @@ def main() -> None:
         compile_losses(algorithm)
         generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
         ours(algorithm, data, 3, generator)  # compilation, not timed
-        ref, fast = [], []
+        flops = useful_flops(reference_algorithm, data, generator)
+        ref, fast, matmul = [], [], []
         for _ in range(args.rounds):
             ref.append(corl_reference(reference_algorithm, expert, offline, args.updates, rng))
             fast.append(ours(algorithm, data, args.updates, generator))
+            matmul.append(bf16_matmul_rate())
         batch = "+".join(f"{v}" for v in algorithm.batch_sizes.values())
-        ratio = statistics.median(f / r for f, r in zip(fast, ref))
-        print(f"{name:18s} {batch:>16s} {statistics.median(ref):12.1f} {statistics.median(fast):8.1f} {ratio:6.2f}x")
+        med = statistics.median
+        ratio = med(f / r for f, r in zip(fast, ref))
+        fraction = med(f * flops / m for f, m in zip(fast, matmul))  # per round: the core's speed cancels
+        print(f"{name:18s} {batch:>16s} {med(ref):12.1f} {med(fast):8.1f} {ratio:6.2f}x "
+              f"{flops / 1e9:9.2f} {med(fast) * flops / 1e9:8.1f} {med(matmul) / 1e9:15.0f} {fraction:6.1%}")
 
 
 if __name__ == "__main__":
