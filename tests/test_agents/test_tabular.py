@@ -254,7 +254,7 @@ def test_recoil_extraction_recovers_the_optimal_policy(setting, achievable, name
 
 def test_tabular_code_does_not_import_torch():
     """agents.tabular and agents.divergences never import torch (the package root may)."""
-    root = Path(__file__).resolve().parents[1] / "agents"
+    root = Path(__file__).resolve().parents[2] / "agents"
     for path in [root / "divergences.py", *sorted((root / "tabular").glob("*.py"))]:
         for node in ast.walk(ast.parse(path.read_text())):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
