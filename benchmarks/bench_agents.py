@@ -49,14 +49,15 @@ import torch
 
 from agents import ALGORITHMS
 from agents.data import prepare, transform
-from agents.loop import compile_losses, make_config, update_precision
+from agents.compile import compile_losses
+from agents.loop import make_config, update_precision
 
 
 def small_dataset():
     from imitate_data import DatasetSizes, load_dataset
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from conftest import make_zoo
+    from helpers import make_zoo
 
     root = Path(tempfile.mkdtemp())
     make_zoo(root / "zoo")
