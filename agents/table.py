@@ -7,12 +7,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
-from imitate_data import list_datasets
+from imitate_data import atomic_file, list_datasets
 
 PAPER_TABLE = Path(__file__).with_name("paper_table1.json")
 SCALES = {"d4rl": "d4rl_normalized_score", "ours": "normalized_score"}
@@ -203,10 +202,9 @@ def figure(results: list[dict], steps: int, path: Path, algorithms: list[str] | 
     fig.supxlabel("gradient steps", fontsize=9)
     fig.supylabel("normalized score (D4RL scale)", fontsize=9)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=90)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def write_table(results_root: Path, out: Path, steps: int | None = None, algorithms: list[str] | None = None,

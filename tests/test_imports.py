@@ -111,7 +111,8 @@ def test_agents_reads_imitate_data_only_through_its_public_names():
                 continue
             if target != "imitate_data":
                 wrong.append(f"{name} imports {target}")
-            wrong += [f"{name} imports imitate_data.{n}, not in __all__" for n in names if n not in public]
+            else:
+                wrong += [f"{name} imports imitate_data.{n}, not in __all__" for n in names if n not in public]
     assert wrong == []
 
 
