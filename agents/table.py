@@ -88,18 +88,21 @@ def _mean_std(values: list[float], digits: int = 1) -> str:
 
 def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datasets: list[str] | None):
     results = [r for r in results if r["steps"] == steps]
-    paper, _ = paper_scores()
+    paper_by_algorithm, _ = paper_scores()
     cells: dict[tuple[str, str], list[dict]] = {}
     for result in sorted(results, key=lambda r: r["seed"]):
         cells.setdefault((label(result), result.get("dataset_key", result["dataset"])), []).append(result)
     # A column is a label ("recoil (bf16, compiled)"); the paper's number goes with its algorithm,
     # and a paper algorithm gets a column of its own only while no result of it exists.
-    paper = {(label, dataset): paper[(base, dataset)] for label in {a for a, _ in cells} | {a for a, _ in paper}
-             for base in [label.split(" (")[0]] for dataset in {d for _, d in paper} if (base, dataset) in paper}
+    paper_algorithms = list(dict.fromkeys(a for a, _ in paper_by_algorithm))
+    algorithm_of = {a: a for a in paper_algorithms} | {label(r): r["algorithm"] for r in results}
+    paper = {(column, dataset): paper_by_algorithm[(algorithm, dataset)]
+             for column, algorithm in algorithm_of.items() for _, dataset in paper_by_algorithm
+             if (algorithm, dataset) in paper_by_algorithm}
     found = sorted({a for a, _ in cells})
-    paper_algorithms = list(dict.fromkeys(a for a, _ in paper_scores()[0]))
-    columns = algorithms or ([a for a in paper_algorithms if not any(f.split(" (")[0] == a for f in found)]
-                             + sorted(found, key=lambda f: (f.split(" (")[0] not in paper_algorithms, f)))
+    with_results = {algorithm_of[f] for f in found}
+    columns = algorithms or ([a for a in paper_algorithms if a not in with_results]
+                             + sorted(found, key=lambda f: (algorithm_of[f] not in paper_algorithms, f)))
     rows = datasets or list_datasets() + sorted({d for _, d in cells} - set(list_datasets()))
     return cells, columns, rows, paper
 
