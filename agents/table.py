@@ -82,6 +82,22 @@ def budget(results: list[dict], steps: int) -> list[tuple[str, int, float]]:
     return rows
 
 
+def disagrees(group: list[dict], paper: tuple[float, float]) -> bool:
+    """The protocol's test of a cell against the paper: the means (D4RL scale) differ by more
+    than both error bars together (our std over seeds plus the paper's)."""
+    finals = [final_score(r, "d4rl") for r in group]
+    return abs(float(np.mean(finals)) - paper[0]) > float(np.std(finals)) + paper[1]
+
+
+def read_notes(path: Path | None) -> dict:
+    """``{"checks": {"<algorithm>/<dataset>": "what was checked"}, "costs": run_cost.json}``
+    from the files beside the results, where they exist."""
+    if path is None:
+        return {}
+    files = {"checks": path / "table1_checks.json", "costs": path / "run_cost.json"}
+    return {key: json.loads(f.read_text()) for key, f in files.items() if f.exists()}
+
+
 def _mean_std(values: list[float], digits: int = 1) -> str:
     return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
 
@@ -108,7 +124,10 @@ def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datase
 
 
 def markdown(results: list[dict], steps: int, algorithms: list[str] | None = None,
-             datasets: list[str] | None = None, command: str | None = None) -> str:
+             datasets: list[str] | None = None, command: str | None = None, notes: dict | None = None) -> str:
+    """The results file. ``notes`` (``read_notes``): the one line on what was checked per cell
+    that disagrees with the paper, and ``benchmarks/run_cost.py``'s projected costs."""
+    notes = notes or {}
     cells, columns, rows, paper = _cells(results, steps, algorithms, datasets)
     _, source = paper_scores()
     used = [r for group in cells.values() for r in group]
@@ -156,11 +175,33 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
               "Median wall time of a run that did not resume, on the machine that made it (see each JSON's "
               "`host`), and what the 36 runs of a method (12 cells x 3 seeds) cost at that rate.", "",
               "| algorithm | runs timed | core-hours per run | core-hours for 36 runs |", "|---|---|---|---|"]
-    lines += [f"| {a} | {n} | {hours:.2f} | {36 * hours:.0f} |" for a, n, hours in budget(used, steps)]
+    timed = budget(used, steps)
+    lines += [f"| {a} | {n} | {hours:.2f} | {36 * hours:.0f} |" for a, n, hours in timed]
+    costs = notes.get("costs")
+    if costs and costs["steps"] == steps:
+        timed_algorithms = {next(r["algorithm"] for r in used if label(r) == a) for a, _, _ in timed}
+        projected = {a: s for a, s in costs["summary"].items() if a not in timed_algorithms}
+        if projected:
+            lines += ["", "Projected for the methods without a timed run (`" + costs["command"] + "` wrote "
+                      "results/run_cost.json; each run's parts timed on each task's random+expert cell and "
+                      f"scaled by recoil's committed wall time over its projection, {costs['calibration']:.2f}):",
+                      "", "| algorithm | core-hours per run, by task | core-hours for 36 runs |", "|---|---|---|"]
+            lines += [f"| {a} | " + ", ".join(f"{t} {h:.2f}" for t, h in s["core_hours_per_run"].items())
+                      + f" | {s['core_hours_36_runs']:.0f} |" for a, s in projected.items()
+                      if s["core_hours_36_runs"] is not None]
     rising = [(a, d) for (a, d), group in sorted(cells.items()) if a in columns and d in rows and still_rising(group)]
     lines += ["", "## Extensions", "",
               "Cells still rising at the last step by the protocol's rule (run to 300k steps for that method):", ""]
     lines += [f"- {d}, {a}" for a, d in rising] or ["- none"]
+    checks = notes.get("checks", {})
+    apart = [(a, d, cells[(a, d)]) for d in rows for a in columns
+             if (a, d) in cells and (a, d) in paper and disagrees(cells[(a, d)], paper[(a, d)])]
+    lines += ["", "## Cells apart from the paper", "",
+              "Where our mean and the paper's differ by more than both error bars together (D4RL scale), and "
+              "what was checked (results/table1_checks.json):", ""]
+    lines += [f"- {d}, {a}: {_mean_std([final_score(r, 'd4rl') for r in group])} against "
+              + "{:.2f} ± {:.2f}. ".format(*paper[(a, d)])
+              + checks.get(f"{group[0]['algorithm']}/{d}", "Not checked yet.") for a, d, group in apart] or ["- none"]
     return "\n".join(lines) + "\n"
 
 
@@ -223,6 +264,7 @@ def write_table(results_root: Path, out: Path, steps: int | None = None, algorit
     out.parent.mkdir(parents=True, exist_ok=True)
     md, png = out.with_name(out.name + ".md"), out.with_name(out.name + ".png")
     command = f"imitate-sweep table --steps {steps} --results {results_root} --out {out}"
-    md.write_text(markdown(results, steps, algorithms, datasets, command))
+    with atomic_file(md) as tmp:
+        tmp.write_text(markdown(results, steps, algorithms, datasets, command, read_notes(Path(results_root).parent)))
     figure(results, steps, png, algorithms, datasets)
     return md, png

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from agents.table import budget, markdown, still_rising
+from agents.table import budget, disagrees, markdown, still_rising
 
 
 def result(seed: int, curve: list[float], wall: float = 3600.0, resumed: int | None = None,
@@ -41,3 +41,34 @@ def test_the_table_lists_the_extensions_and_pairs_the_paper_with_our_label():
     # the paper's ReCOIL goes with our recoil column, which takes the paper algorithm's place
     assert "31.0 ± 0.8 (n=3) [95.04 ± 4.48]" in md
     assert "| recoil |" not in md.split("## Final score")[1].split("\n")[2]
+
+
+def test_a_cell_apart_from_the_paper_is_listed_with_what_was_checked():
+    # the paper's recoil on hopper-medium+expert: 63.26 +- 4.99
+    apart = [result(s, [10, 90 + s], dataset="hopper-medium+expert") for s in range(3)]
+    close = [result(s, [10, 93 + s]) for s in range(3)]  # 94.0 +- 0.8 against 95.04 +- 4.48
+    notes = {"checks": {"recoil/hopper-medium+expert": "Checked the data."}}
+    md = markdown(apart + close, 20_000, datasets=["hopper-random+expert", "hopper-medium+expert"], notes=notes)
+    section = md.split("## Cells apart from the paper")[1]
+    assert "- hopper-medium+expert, recoil (bf16, compiled): 91.0 ± 0.8 against 63.26 ± 4.99. Checked the data." in section
+    assert "hopper-random+expert" not in section
+    unchecked = markdown(apart, 20_000, datasets=["hopper-medium+expert"])
+    assert "63.26 ± 4.99. Not checked yet." in unchecked
+
+
+def test_disagreement_needs_more_than_both_error_bars():
+    group = [result(s, [score]) for s, score in enumerate([80.0, 90.0, 100.0])]  # 90 +- 8.2
+    assert not disagrees(group, (100.0, 2.0))  # 10 apart < 8.2 + 2.0
+    assert disagrees(group, (100.0, 1.5))  # 10 apart > 8.2 + 1.5
+
+
+def test_the_budget_projects_the_methods_without_a_timed_run():
+    costs = {"steps": 20_000, "command": "python benchmarks/run_cost.py", "calibration": 0.8,
+             "summary": {"recoil": {"core_hours_per_run": {"hopper": 0.7}, "core_hours_36_runs": None},
+                         "oril": {"core_hours_per_run": {"hopper": 0.2, "halfcheetah": 0.25, "walker2d": 0.25,
+                                                         "ant": 0.3}, "core_hours_36_runs": 9.0}}}
+    md = markdown([result(s, [1, 2]) for s in range(3)], 20_000, datasets=["hopper-random+expert"],
+                  notes={"costs": costs})
+    budget_section = md.split("## Budget")[1].split("## Extensions")[0]
+    assert "| oril | hopper 0.20, halfcheetah 0.25, walker2d 0.25, ant 0.30 | 9 |" in budget_section
+    assert "| recoil | hopper" not in budget_section  # timed by its own runs
