@@ -96,7 +96,8 @@ def test_a_killed_worker_is_retried_and_resumes_to_the_uninterrupted_result(whol
             killed_at = torch.load(checkpoint, weights_only=True)["step"]
             os.kill(json.loads((victim.run_dir / "worker.json").read_text())["pid"], signal.SIGKILL)
         time.sleep(0.02)
-    sweep.join(timeout=300)
+    sweep.join(timeout=900)  # a retried worker starts a fresh process: minutes on a machine busy with training
+    assert not sweep.is_alive(), "the sweep did not finish within 900 s of the kill"
     assert killed_at is not None and killed_at < STEPS, "the run finished before it could be killed"
     finished, failed = outcome[0]
     assert not failed and len(finished) == 2
