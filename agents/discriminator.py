@@ -131,9 +131,14 @@ class DiscriminatorRewardAlgorithm(Algorithm):
     def agent_update(self, batch: dict, reward: torch.Tensor) -> dict[str, torch.Tensor]:
         raise NotImplementedError
 
+    def frozen_reward(self, offline: dict) -> torch.Tensor:
+        """The frozen discriminator's reward on the offline batch: a method of the algorithm so
+        that ``compile=True`` can compile it (its tanh layers run eagerly in bf16 otherwise)."""
+        return self.discriminator.reward(offline)
+
     def update(self, batch: dict) -> dict[str, torch.Tensor]:
         if self.discriminator.pretraining:
             disc_loss = self.discriminator.update(batch)
             return {**{key: torch.zeros(()) for key in self.log_keys}, "disc_loss": disc_loss}
-        logs = self.agent_update(batch, self.discriminator.reward(batch["offline"]))
+        logs = self.agent_update(batch, self.frozen_reward(batch["offline"]))
         return {**logs, "disc_loss": self.discriminator.last_loss}

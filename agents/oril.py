@@ -31,7 +31,7 @@ class ORILConfig(TD3BCConfig, DiscriminatorOptions):
 class ORIL(DiscriminatorRewardAlgorithm):
     Config = ORILConfig
     name = "oril"
-    compiled = ("critic_loss",)
+    compiled = ("critic_loss", "actor_loss", "frozen_reward")
     log_keys = ("critic_loss", "actor_loss")
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: ORILConfig, total_steps: int):
@@ -49,9 +49,14 @@ class ORIL(DiscriminatorRewardAlgorithm):
         q = self.td3bc.critic(offline["observations"], offline["actions"])
         return (q - target).pow(2).mean(1).sum()
 
+    def actor_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """TD3+BC's actor loss (``TD3BC.actor_loss``)."""
+        return self.td3bc.actor_loss(obs, actions)
+
     def agent_update(self, batch: dict, reward: torch.Tensor) -> dict[str, torch.Tensor]:
         offline = batch["offline"]
-        return self.td3bc.update(self.critic_loss(offline, reward), offline["observations"], offline["actions"])
+        return self.td3bc.update(self.critic_loss(offline, reward), offline["observations"], offline["actions"],
+                                 self.actor_loss)
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.td3bc.actor(obs)

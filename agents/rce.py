@@ -37,7 +37,7 @@ class RCEConfig(TD3BCConfig):
 class RCE(Algorithm):
     Config = RCEConfig
     name = "rce"
-    compiled = ("critic_loss",)
+    compiled = ("critic_loss", "actor_loss")
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: RCEConfig, total_steps: int):
         super().__init__(obs_dim, act_dim, cfg, total_steps)
@@ -59,10 +59,14 @@ class RCE(Algorithm):
         bce = F.binary_cross_entropy_with_logits(logits, targets.expand_as(logits), reduction="none")
         return (weights * bce).mean(1).sum()
 
+    def actor_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """TD3+BC's actor loss on the classifier's probability (``TD3BC.actor_loss``)."""
+        return self.td3bc.actor_loss(obs, actions)
+
     def update(self, batch: dict) -> dict[str, torch.Tensor]:
         offline = batch["offline"]
         loss = self.critic_loss(offline, batch["expert"]["observations"])
-        return self.td3bc.update(loss, offline["observations"], offline["actions"])
+        return self.td3bc.update(loss, offline["observations"], offline["actions"], self.actor_loss)
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.td3bc.actor(obs)

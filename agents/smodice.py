@@ -63,7 +63,7 @@ class SMODICEConfig(DiscriminatorOptions):
 class SMODICE(DiscriminatorRewardAlgorithm):
     Config = SMODICEConfig
     name = "smodice"
-    compiled = ("losses",)
+    compiled = ("losses", "frozen_reward")
     log_keys = ("value_loss", "policy_loss", "entropy_coeff", "w_mean")
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: SMODICEConfig, total_steps: int):

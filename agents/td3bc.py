@@ -70,21 +70,28 @@ class TD3BC(Stateful):
         noise = (torch.randn_like(action) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
         return self.critic_target(next_obs, (action + noise).clamp(-1.0, 1.0))
 
-    def update(self, critic_loss: torch.Tensor, obs: torch.Tensor, actions: torch.Tensor) -> dict[str, torch.Tensor]:
-        """One critic step on ``critic_loss``; every ``policy_freq``-th call also the actor step
-        ``-lambda E[Q_1(s, pi(s))] + E[(pi(s) - a)^2]``, ``lambda = alpha / E|Q_1|`` (the TD3+BC
-        actor loss of ``oril_pytorch.py``/``rce_pytorch.py`` ``train_step``; the squared error is
-        averaged over action dimensions too, as released), then Polyak updates of both targets."""
+    def actor_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``-lambda E[Q_1(s, pi(s))] + E[(pi(s) - a)^2]``, ``lambda = alpha / E|Q_1|``: the TD3+BC
+        actor loss of ``oril_pytorch.py``/``rce_pytorch.py`` ``train_step`` (the squared error is
+        averaged over action dimensions too, as released)."""
+        pi = self.actor(obs)
+        q = self.q_value(self.critic(obs, pi)[0])
+        lam = self.cfg.alpha / q.abs().mean().detach()
+        return -lam * q.mean() + F.mse_loss(pi, actions)
+
+    def update(self, critic_loss: torch.Tensor, obs: torch.Tensor, actions: torch.Tensor,
+               actor_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
+               ) -> dict[str, torch.Tensor]:
+        """One critic step on ``critic_loss``; every ``policy_freq``-th call also the actor step on
+        ``actor_loss(obs, actions)`` (default ``self.actor_loss``; the algorithm passes its own
+        method, which ``compile=True`` compiles), then Polyak updates of both targets."""
         cfg = self.cfg
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
         self.iterations += 1
         if self.iterations % cfg.policy_freq == 0:
-            pi = self.actor(obs)
-            q = self.q_value(self.critic(obs, pi)[0])
-            lam = cfg.alpha / q.abs().mean().detach()
-            actor_loss = -lam * q.mean() + F.mse_loss(pi, actions)
+            actor_loss = (actor_loss or self.actor_loss)(obs, actions)
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_opt.step()
