@@ -80,22 +80,21 @@ class TD3BC(Stateful):
         return -lam * q.mean() + F.mse_loss(pi, actions)
 
     def update(self, critic_loss: torch.Tensor, obs: torch.Tensor, actions: torch.Tensor,
-               actor_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
-               ) -> dict[str, torch.Tensor]:
+               actor_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> dict[str, torch.Tensor]:
         """One critic step on ``critic_loss``; every ``policy_freq``-th call also the actor step on
-        ``actor_loss(obs, actions)`` (default ``self.actor_loss``; the algorithm passes its own
-        method, which ``compile=True`` compiles), then Polyak updates of both targets."""
+        ``actor_loss(obs, actions)`` (``self.actor_loss`` through the algorithm's own method, which
+        ``compile=True`` compiles), then Polyak updates of both targets."""
         cfg = self.cfg
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
         self.iterations += 1
         if self.iterations % cfg.policy_freq == 0:
-            actor_loss = (actor_loss or self.actor_loss)(obs, actions)
+            loss = actor_loss(obs, actions)
             self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
+            loss.backward()
             self.actor_opt.step()
             polyak(self.critic_target, self.critic, cfg.tau)
             polyak(self.actor_target, self.actor, cfg.tau)
-            self.last_actor_loss = actor_loss.detach()
+            self.last_actor_loss = loss.detach()
         return {"critic_loss": critic_loss.detach(), "actor_loss": self.last_actor_loss}
