@@ -182,9 +182,12 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
         timed_algorithms = {next(r["algorithm"] for r in used if label(r) == a) for a, _, _ in timed}
         projected = {a: s for a, s in costs["summary"].items() if a not in timed_algorithms}
         if projected:
+            anchor = costs["anchor"]
             lines += ["", "Projected for the methods without a timed run (`" + costs["command"] + "` wrote "
-                      "results/run_cost.json; each run's parts timed on each task's random+expert cell and "
-                      f"scaled by recoil's committed wall time over its projection, {costs['calibration']:.2f}):",
+                      "results/run_cost.json): each run's parts timed on each task's random+expert cell, in rounds "
+                      f"that also time {anchor['algorithm']} on {anchor['task']}, whose committed runs took "
+                      f"{anchor['wall_s'] / 3600:.2f} core-hours; a cost is that times the median over rounds of "
+                      "the run's projection over the anchor's:",
                       "", "| algorithm | core-hours per run, by task | core-hours for 36 runs |", "|---|---|---|"]
             lines += [f"| {a} | " + ", ".join(f"{t} {h:.2f}" for t, h in s["core_hours_per_run"].items())
                       + f" | {s['core_hours_36_runs']:.0f} |" for a, s in projected.items()

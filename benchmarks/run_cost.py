@@ -1,22 +1,23 @@
 """What one Table 1 run of each method costs, before the campaign runs it (issue 17: "measure each
 method's cost per 100k steps first and write the budget").
 
-For each algorithm and task, on the task's ``random+expert`` cell with the campaign's settings
-(``train(precision="bf16", compile=True)``, the task's defaults), this times the parts of a run
-separately, in the order the loop does them:
+For each task, on its ``random+expert`` cell with the campaign's settings
+(``train(precision="bf16", compile=True)``, the task's defaults), it builds every algorithm and
+times the parts of a run the loop does:
 
 * the discriminator pretraining of the methods that have one (``disc_steps`` updates, its
   compilation included, as a run pays it once);
-* the agent's updates: ``--warmup`` updates (compilation) untimed, then ``--updates`` timed;
+* the agent's updates: ``--warmup`` updates (compilation) untimed, then ``--rounds`` rounds of
+  ``--updates`` updates;
 * evaluation: ``--eval-steps`` environment steps of the algorithm's deterministic policy through
   the same wrappers as ``agents.loop.evaluate``; a run's evaluations are costed as if every
   episode lasted the full 1000 steps (the worst case: 10 x 10 periodic + 50 final episodes).
 
 projected run = pretraining + (steps - disc_steps) x seconds per update + 150000 x seconds per
-environment step. The projections are measured on whatever else the machine runs (during the
-campaign: its two runs), so the script also projects ``recoil`` and divides by the median wall
-time of recoil's committed 100k runs (``results/runs/recoil``) on the same task: that ratio,
-measured in the same process, converts every projection into the campaign's conditions.
+environment step, per round. The campaign's two runs share the machine while this measures, and
+their load varies, so every round also times the anchor, ``recoil`` on hopper, whose committed
+100k runs (``results/runs/recoil/hopper-*``) give its real cost. A method's cost is that wall
+time times the median over rounds of its projection over the anchor's in the same round.
 
     python benchmarks/run_cost.py [--algorithms recoil smodice oril rce bc ivlearn] [--tasks hopper ...]
 
@@ -45,60 +46,67 @@ from imitate_data import atomic_file, load_dataset
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 EVALUATION_EPISODES = 10 * 10 + 50  # ten periodic evaluations of 10 episodes, one final of 50
 EPISODE_STEPS = 1000
+ANCHOR = ("recoil", "hopper")
 
 
-def time_updates(algorithm, data, generator, autocast, count: int) -> float:
-    """Seconds for ``count`` updates of the loop's body (sample, then update)."""
-    start = time.perf_counter()
-    for _ in range(count):
-        batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
-        with autocast:
-            algorithm.update(batch)
-    return time.perf_counter() - start
+class Subject:
+    """One algorithm on one task, built as ``train`` builds it, with the loop's update body."""
 
+    def __init__(self, name: str, dataset, steps: int):
+        cls = ALGORITHMS[name]
+        self.name, self.task, self.dataset, self.steps = name, dataset.composition.task, dataset, steps
+        self.cfg = make_config(cls, cls.task_defaults(self.task))
+        torch.manual_seed(0)
+        self.data = prepare(dataset, getattr(self.cfg, "standardize", False), getattr(self.cfg, "absorbing", False))
+        self.algorithm = cls(self.data.obs_dim, self.data.act_dim, self.cfg, steps)
+        compile_losses(self.algorithm)
+        self.generator = torch.Generator().manual_seed(0)
+        self.autocast = update_precision("cpu", "bf16")
+        self.disc_steps = getattr(self.cfg, "disc_steps", 0)
+        self.pretraining_s = self.time_updates(self.disc_steps)
+        self.env_step_s = 0.0
+        self.update_s: list[float] = []
 
-def time_env_steps(algorithm, data, dataset, count: int, seed: int = 0) -> float:
-    """Seconds per environment step of deterministic actions, as ``agents.loop.evaluate`` acts."""
-    with data.wrap_env(dataset.make_env()) as env, torch.no_grad():
-        obs, _ = env.reset(seed=seed)
+    def time_updates(self, count: int) -> float:
         start = time.perf_counter()
         for _ in range(count):
-            action = algorithm.act(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy().clip(-1.0, 1.0)
-            obs, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                obs, _ = env.reset()
-        return (time.perf_counter() - start) / count
+            batch = self.data.sample(self.algorithm.batch_sizes, self.generator, self.algorithm.batch_keys)
+            with self.autocast:
+                self.algorithm.update(batch)
+        return time.perf_counter() - start
+
+    def time_env_steps(self, count: int, seed: int = 0) -> float:
+        """Seconds per environment step of deterministic actions, as ``agents.loop.evaluate`` acts."""
+        with self.data.wrap_env(self.dataset.make_env()) as env, torch.no_grad():
+            obs, _ = env.reset(seed=seed)
+            start = time.perf_counter()
+            for _ in range(count):
+                action = self.algorithm.act(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
+                obs, _, terminated, truncated, _ = env.step(action.clip(-1.0, 1.0))
+                if terminated or truncated:
+                    obs, _ = env.reset()
+            return (time.perf_counter() - start) / count
+
+    def projected_s(self, update_s: float) -> float:
+        return (self.pretraining_s + (self.steps - self.disc_steps) * update_s
+                + EVALUATION_EPISODES * EPISODE_STEPS * self.env_step_s)
+
+    def record(self) -> dict:
+        return {"algorithm": self.name, "task": self.task, "dataset": self.dataset.name,
+                "config": dataclasses.asdict(self.cfg), "disc_steps": self.disc_steps,
+                "pretraining_s": self.pretraining_s, "update_s": self.update_s, "env_step_s": self.env_step_s,
+                "projected_s": self.projected_s(statistics.median(self.update_s))}
 
 
-def measure(name: str, dataset, steps: int, warmup: int, updates: int, eval_steps: int) -> dict:
-    algorithm_cls = ALGORITHMS[name]
-    cfg = make_config(algorithm_cls, algorithm_cls.task_defaults(dataset.composition.task))
-    torch.manual_seed(0)
-    data = prepare(dataset, getattr(cfg, "standardize", False), getattr(cfg, "absorbing", False))
-    algorithm = algorithm_cls(data.obs_dim, data.act_dim, cfg, steps)
-    compile_losses(algorithm)
-    generator = torch.Generator().manual_seed(0)
-    autocast = update_precision("cpu", "bf16")
-    disc_steps = getattr(cfg, "disc_steps", 0)
-    pretraining = time_updates(algorithm, data, generator, autocast, disc_steps)
-    time_updates(algorithm, data, generator, autocast, warmup)
-    per_update = time_updates(algorithm, data, generator, autocast, updates) / updates
-    per_env_step = time_env_steps(algorithm, data, dataset, eval_steps)
-    evaluation = EVALUATION_EPISODES * EPISODE_STEPS * per_env_step
-    return {"algorithm": name, "task": dataset.composition.task, "dataset": dataset.name,
-            "config": dataclasses.asdict(cfg), "disc_steps": disc_steps,
-            "pretraining_s": pretraining, "update_s": per_update, "env_step_s": per_env_step,
-            "projected_s": pretraining + (steps - disc_steps) * per_update + evaluation}
-
-
-def recoil_wall_times(results_root: Path, steps: int) -> dict[str, float]:
-    """Median wall time per task of recoil's committed runs at ``steps`` that did not resume."""
-    walls: dict[str, list[float]] = {}
-    for result in load_results(results_root):
-        if (result["algorithm"], result["steps"], result["precision"]) == ("recoil", steps, "bf16") \
-                and result.get("compile") and not result.get("resumed_from_step"):
-            walls.setdefault(result["dataset"].split("-")[0], []).append(result["wall_time_s"])
-    return {task: statistics.median(w) for task, w in walls.items()}
+def anchor_wall_s(results_root: Path, steps: int) -> float:
+    """Median wall time of the anchor's committed runs at ``steps`` that did not resume."""
+    walls = [r["wall_time_s"] for r in load_results(results_root)
+             if (r["algorithm"], r["dataset"].split("-")[0], r["steps"], r["precision"]) == (*ANCHOR, steps, "bf16")
+             and r.get("compile") and not r.get("resumed_from_step")]
+    if not walls:
+        raise SystemExit(f"no finished {ANCHOR[0]} run on {ANCHOR[1]} at {steps} steps under {results_root}: "
+                         "the projections have nothing to be scaled by")
+    return statistics.median(walls)
 
 
 def main() -> None:
@@ -107,45 +115,60 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="*", default=["hopper", "halfcheetah", "walker2d", "ant"])
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--warmup", type=int, default=50)
-    parser.add_argument("--updates", type=int, default=300)
+    parser.add_argument("--updates", type=int, default=60)
+    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--eval-steps", type=int, default=2000)
     parser.add_argument("--out", type=Path, default=RESULTS / "run_cost.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    algorithms = list(dict.fromkeys(["recoil", *args.algorithms]))  # recoil calibrates
-    rows = []
-    with tqdm(total=len(algorithms) * len(args.tasks), desc="run cost") as bar:
+    wall = anchor_wall_s(RESULTS / "runs", args.steps)
+    anchor = Subject(ANCHOR[0], load_dataset(f"{ANCHOR[1]}-random+expert"), args.steps)
+    anchor.time_updates(args.warmup)
+    anchor.env_step_s = anchor.time_env_steps(args.eval_steps)
+    subjects, cost = [], {}
+    with tqdm(total=len(args.algorithms) * len(args.tasks), desc="run cost") as bar:
         for task in args.tasks:
             dataset = load_dataset(f"{task}-random+expert")
-            for name in algorithms:
+            group = []
+            for name in args.algorithms:
                 bar.set_postfix_str(f"{name} on {task}")
-                rows.append(measure(name, dataset, args.steps, args.warmup, args.updates, args.eval_steps))
+                subject = Subject(name, dataset, args.steps)
+                subject.time_updates(args.warmup)
+                subject.env_step_s = subject.time_env_steps(args.eval_steps)
+                group.append(subject)
                 bar.update(1)
-    measured = recoil_wall_times(RESULTS / "runs", args.steps)
-    # One factor for every task: the tasks recoil has finished runs on (projection -> campaign).
-    ratios = [measured[r["task"]] / r["projected_s"] for r in rows
-              if r["algorithm"] == "recoil" and r["task"] in measured]
-    factor = statistics.median(ratios) if ratios else 1.0
-    print(f"calibration: recoil's committed 100k wall time / its projection here = {factor:.2f} "
-          f"(tasks {', '.join(sorted(measured)) or 'none: uncalibrated'})")
-    print(f"{'algorithm':10s} {'task':12s} {'update ms':>9s} {'pretrain s':>10s} {'env step ms':>11s} "
-          f"{'projected h':>11s} {'calibrated h':>12s}")
-    for r in rows:
-        r["calibrated_s"] = r["projected_s"] * factor
-        print(f"{r['algorithm']:10s} {r['task']:12s} {1e3 * r['update_s']:9.2f} {r['pretraining_s']:10.1f} "
-              f"{1e3 * r['env_step_s']:11.3f} {r['projected_s'] / 3600:11.2f} {r['calibrated_s'] / 3600:12.2f}")
+            ratios: dict[int, list[float]] = {id(s): [] for s in group}
+            for _ in range(args.rounds):
+                anchor_s = anchor.time_updates(args.updates) / args.updates
+                anchor.update_s.append(anchor_s)
+                for subject in group:
+                    subject.update_s.append(subject.time_updates(args.updates) / args.updates)
+                    ratios[id(subject)].append(subject.projected_s(subject.update_s[-1]) / anchor.projected_s(anchor_s))
+            for subject in group:
+                cost[(subject.name, task)] = wall * statistics.median(ratios[id(subject)])
+                subjects.append(subject)
+            del group, dataset  # one task's datasets in memory at a time
+    print(f"anchor: {ANCHOR[0]} on {ANCHOR[1]}, committed 100k wall time {wall / 3600:.2f} h")
+    print(f"{'algorithm':10s} {'task':12s} {'update ms':>9s} {'pretrain s':>10s} {'env step ms':>11s} {'core-hours':>10s}")
+    rows = []
+    for subject in subjects:
+        row = subject.record() | {"core_hours": cost[(subject.name, subject.task)] / 3600}
+        rows.append(row)
+        print(f"{subject.name:10s} {subject.task:12s} {1e3 * statistics.median(subject.update_s):9.2f} "
+              f"{subject.pretraining_s:10.1f} {1e3 * subject.env_step_s:11.3f} {row['core_hours']:10.2f}")
     summary = {}
-    for name in algorithms:
-        per_task = {r["task"]: r["calibrated_s"] / 3600 for r in rows if r["algorithm"] == name}
+    for name in args.algorithms:
+        per_task = {r["task"]: r["core_hours"] for r in rows if r["algorithm"] == name}
         # 36 runs = 3 cells x 3 seeds on each of the four tasks
-        summary[name] = {"core_hours_per_run": per_task, "core_hours_36_runs": 9 * sum(per_task.values())
-                         if len(per_task) == 4 else None}
+        total = 9 * sum(per_task.values()) if len(per_task) == 4 else None
+        summary[name] = {"core_hours_per_run": per_task, "core_hours_36_runs": total}
         print(f"{name}: core-hours per run " + ", ".join(f"{t} {h:.2f}" for t, h in per_task.items())
-              + (f"; 36 runs {summary[name]['core_hours_36_runs']:.0f}" if len(per_task) == 4 else ""))
+              + (f"; 36 runs {total:.0f}" if total is not None else ""))
     report = {"command": "python benchmarks/run_cost.py " + " ".join(
                   f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
                   for k, v in vars(args).items() if k != "out"),
-              "steps": args.steps, "calibration": factor, "recoil_wall_s": measured,
+              "steps": args.steps, "anchor": {"algorithm": ANCHOR[0], "task": ANCHOR[1], "wall_s": wall,
+                                              "update_s": anchor.update_s},
               "torch_version": torch.__version__, "measurements": rows, "summary": summary}
     with atomic_file(args.out) as tmp:
         Path(tmp).write_text(json.dumps(report, indent=1) + "\n")

@@ -63,7 +63,8 @@ def test_disagreement_needs_more_than_both_error_bars():
 
 
 def test_the_budget_projects_the_methods_without_a_timed_run():
-    costs = {"steps": 20_000, "command": "python benchmarks/run_cost.py", "calibration": 0.8,
+    costs = {"steps": 20_000, "command": "python benchmarks/run_cost.py",
+             "anchor": {"algorithm": "recoil", "task": "hopper", "wall_s": 2520.0},
              "summary": {"recoil": {"core_hours_per_run": {"hopper": 0.7}, "core_hours_36_runs": None},
                          "oril": {"core_hours_per_run": {"hopper": 0.2, "halfcheetah": 0.25, "walker2d": 0.25,
                                                          "ant": 0.3}, "core_hours_36_runs": 9.0}}}
