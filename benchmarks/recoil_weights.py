@@ -5,8 +5,10 @@ ReCOIL's policy is advantage-weighted BC on the mixture, ``w = min(exp(3 (min Q'
 singles out the expert's transitions inside the mixture. This reads a run's checkpoint (a finished
 or running sweep run), recomputes ``w`` on every mixture transition under the run's precision,
 and splits it by provenance (``is_expert``, read here for analysis only, never by the method):
-mean weight, the fraction at the cap, and the expert transitions' share of the total weight
-against their share of the data. It draws the two groups' histograms of ``log w``.
+mean and median weight, the fraction at the cap, and the expert transitions' share of the total
+weight against their share of the data; then median and fraction capped by the transitions' step
+within their episode (the first 50 steps are where random and expert states overlap: a random
+hopper episode lasts about 22 steps). It draws the two groups' histograms of ``log w``.
 
     python benchmarks/recoil_weights.py --run runs/sweep/recoil/halfcheetah-random+expert/seed0-100000-bf16-compiled
 
@@ -32,8 +34,9 @@ RESULTS = Path(__file__).resolve().parents[1] / "results" / "recoil_weights"
 
 
 @torch.no_grad()
-def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, np.ndarray, np.ndarray]:
-    """The run's spec, ``w`` on every mixture transition, and the transitions' provenance."""
+def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
+    """The run's spec, ``w`` on every mixture transition, the transitions' provenance and their
+    step within their episode."""
     spec = json.loads((run / "run.json").read_text())
     if spec["algorithm"] != "recoil":
         raise SystemExit(f"{run} is a {spec['algorithm']} run; this reads recoil's advantage weights")
@@ -54,18 +57,34 @@ def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, np.ndarray, n
             q = algorithm.target_q(obs, actions)
             _, w = algorithm.advantage_weights(obs, q, len(obs))
             weights.append(w.float().numpy())
+    steps = episode_steps(np.asarray(offline.episode_starts), len(offline.rewards))
     return (spec | {"checkpoint_step": state["step"], "cap": cfg.awr_max_weight}, np.concatenate(weights),
-            np.asarray(offline.is_expert))
+            np.asarray(offline.is_expert), steps)
 
 
-def summary(weights: np.ndarray, is_expert: np.ndarray, cap: float) -> dict:
+EPISODE_STEP_BANDS = ((0, 50), (50, 200), (200, 1000))  # the start, where random and expert states overlap
+
+
+def _groups(weights: np.ndarray, is_expert: np.ndarray, cap: float) -> dict:
     groups = {"expert": weights[is_expert], "non_expert": weights[~is_expert]}
     return {"transitions": {k: int(len(v)) for k, v in groups.items()},
-            "expert_share_of_data": float(is_expert.mean()),
-            "expert_share_of_weight": float(groups["expert"].sum() / weights.sum()),
-            "mean_weight": {k: float(v.mean()) for k, v in groups.items()},
-            "median_weight": {k: float(np.median(v)) for k, v in groups.items()},
-            "fraction_capped": {k: float((v >= cap).mean()) for k, v in groups.items()}}
+            "median_weight": {k: float(np.median(v)) if len(v) else None for k, v in groups.items()},
+            "fraction_capped": {k: float((v >= cap).mean()) if len(v) else None for k, v in groups.items()}}
+
+
+def summary(weights: np.ndarray, is_expert: np.ndarray, episode_step: np.ndarray, cap: float) -> dict:
+    """By provenance: over the whole mixture, then by the transitions' step within their episode."""
+    bands = {f"{lo}-{hi}": _groups(weights[m], is_expert[m], cap) for lo, hi in EPISODE_STEP_BANDS
+             if (m := (episode_step >= lo) & (episode_step < hi)).any()}
+    return {"expert_share_of_data": float(is_expert.mean()),
+            "expert_share_of_weight": float(weights[is_expert].sum() / weights.sum()),
+            "mean_weight": {"expert": float(weights[is_expert].mean()), "non_expert": float(weights[~is_expert].mean())},
+            **_groups(weights, is_expert, cap), "by_episode_step": bands}
+
+
+def episode_steps(starts: np.ndarray, n: int) -> np.ndarray:
+    """Each transition's step within its episode, from the episodes' first rows."""
+    return np.arange(n) - np.repeat(starts, np.diff(np.append(starts, n)))
 
 
 def plot(weights: np.ndarray, is_expert: np.ndarray, title: str, path: Path) -> None:
@@ -96,10 +115,10 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     for run in args.run:
-        spec, weights, is_expert = mixture_weights(run)
+        spec, weights, is_expert, steps = mixture_weights(run)
         report = {"run": str(run), "dataset": spec["dataset"], "seed": spec["seed"], "steps": spec["steps"],
                   "checkpoint_step": spec["checkpoint_step"],
-                  **summary(weights, is_expert, spec["cap"])}
+                  **summary(weights, is_expert, steps, spec["cap"])}
         stem = f"{spec['dataset']}-{run.name}"
         with atomic_file(args.out / f"{stem}.json") as tmp:
             tmp.write_text(json.dumps(report, indent=1) + "\n")

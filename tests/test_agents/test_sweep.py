@@ -33,8 +33,11 @@ VOLATILE = {"wall_time_s", "resumed_from_step", "host", "finished", "git_commit"
 
 @pytest.fixture(scope="module")
 def local_ray(session_env, small_dataset):
-    old = {k: os.environ.get(k) for k in session_env}
-    os.environ.update(session_env)  # the workers inherit the test's Minari root and zoo
+    # Ray's workers run at nice 15 unless told otherwise: beside training jobs they would get
+    # almost no CPU and the test would time out.
+    env = session_env | {"RAY_worker_niceness": "0"}
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)  # the workers inherit the test's Minari root and zoo
     # A Ray of its own even where a cluster runs on this machine (a sweep in progress): the
     # workers must inherit this test's environment, and a cluster refuses num_cpus.
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
