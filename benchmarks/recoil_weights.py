@@ -31,6 +31,7 @@ from agents.loop import make_config, update_precision
 from imitate_data import atomic_file, load_dataset
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "recoil_weights"
+EPISODE_STEP_BANDS = ((0, 50), (50, 200), (200, 1000))  # the start, where random and expert states overlap
 
 
 @torch.no_grad()
@@ -60,9 +61,6 @@ def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, np.ndarray, n
     steps = episode_steps(np.asarray(offline.episode_starts), len(offline.rewards))
     return (spec | {"checkpoint_step": state["step"], "cap": cfg.awr_max_weight}, np.concatenate(weights),
             np.asarray(offline.is_expert), steps)
-
-
-EPISODE_STEP_BANDS = ((0, 50), (50, 200), (200, 1000))  # the start, where random and expert states overlap
 
 
 def _groups(weights: np.ndarray, is_expert: np.ndarray, cap: float) -> dict:
