@@ -125,7 +125,7 @@ def main() -> None:
     anchor = Subject(ANCHOR[0], load_dataset(f"{ANCHOR[1]}-random+expert"), args.steps)
     anchor.time_updates(args.warmup)
     anchor.env_step_s = anchor.time_env_steps(args.eval_steps)
-    subjects, cost = [], {}
+    rows = []
     with tqdm(total=len(args.algorithms) * len(args.tasks), desc="run cost") as bar:
         for task in args.tasks:
             dataset = load_dataset(f"{task}-random+expert")
@@ -145,17 +145,14 @@ def main() -> None:
                     subject.update_s.append(subject.time_updates(args.updates) / args.updates)
                     ratios[id(subject)].append(subject.projected_s(subject.update_s[-1]) / anchor.projected_s(anchor_s))
             for subject in group:
-                cost[(subject.name, task)] = wall * statistics.median(ratios[id(subject)])
-                subjects.append(subject)
+                # records only: the subjects (their data and networks) go with the task
+                rows.append(subject.record() | {"core_hours": wall * statistics.median(ratios[id(subject)]) / 3600})
             del group, dataset  # one task's datasets in memory at a time
     print(f"anchor: {ANCHOR[0]} on {ANCHOR[1]}, committed 100k wall time {wall / 3600:.2f} h")
     print(f"{'algorithm':10s} {'task':12s} {'update ms':>9s} {'pretrain s':>10s} {'env step ms':>11s} {'core-hours':>10s}")
-    rows = []
-    for subject in subjects:
-        row = subject.record() | {"core_hours": cost[(subject.name, subject.task)] / 3600}
-        rows.append(row)
-        print(f"{subject.name:10s} {subject.task:12s} {1e3 * statistics.median(subject.update_s):9.2f} "
-              f"{subject.pretraining_s:10.1f} {1e3 * subject.env_step_s:11.3f} {row['core_hours']:10.2f}")
+    for row in rows:
+        print(f"{row['algorithm']:10s} {row['task']:12s} {1e3 * statistics.median(row['update_s']):9.2f} "
+              f"{row['pretraining_s']:10.1f} {1e3 * row['env_step_s']:11.3f} {row['core_hours']:10.2f}")
     summary = {}
     for name in args.algorithms:
         per_task = {r["task"]: r["core_hours"] for r in rows if r["algorithm"] == name}
