@@ -58,6 +58,64 @@ def evaluate(algorithm: Algorithm, data: TrainingData, dataset: ImitationDataset
         return episode_returns(env, act, episodes, seed_base)
 
 
+@dataclasses.dataclass
+class Learner:
+    """Algorithm ``name`` on ``dataset`` as ``train`` builds and steps it: the config (the task's
+    defaults, then the options), the data under the algorithm's transforms, the networks drawn
+    from ``seed`` and the batch generator; ``update`` is the loop's update. Benchmarks and
+    analyses build their algorithms through it, so what they time or read is what a run trains."""
+
+    name: str
+    dataset: ImitationDataset
+    config: object
+    data: TrainingData
+    algorithm: Algorithm
+    generator: torch.Generator
+    seed: int
+    steps: int  # the run's length, which the algorithm's schedules span
+    device: str
+    precision: str
+    autocast: contextlib.AbstractContextManager = dataclasses.field(init=False)  # each update runs in it
+
+    def __post_init__(self) -> None:
+        self.autocast = update_precision(self.device, self.precision)
+
+    @classmethod
+    def build(cls, name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, device: str = "cpu",
+              precision: str = "fp32", **options) -> Learner:
+        algorithm_cls = ALGORITHMS[name]
+        config = make_config(algorithm_cls, {**algorithm_cls.task_defaults(dataset.composition.task), **options})
+        torch.manual_seed(seed)
+        data = prepare(dataset, getattr(config, "standardize", False), getattr(config, "absorbing", False), device)
+        return cls(name, dataset, config, data, algorithm_cls(data.obs_dim, data.act_dim, config, steps),
+                   torch.Generator(device=device).manual_seed(seed), seed, steps, device, precision)
+
+    def twin(self, **changes) -> Learner:
+        """Another learner on the same prepared data, its networks and generator drawn again from
+        the seed (the same initial state), with ``changes`` to its fields (``precision="fp32"``):
+        what a benchmark compares side by side."""
+        torch.manual_seed(self.seed)
+        algorithm = type(self.algorithm)(self.data.obs_dim, self.data.act_dim, self.config, self.steps)
+        return dataclasses.replace(self, algorithm=algorithm,
+                                   generator=torch.Generator(device=self.device).manual_seed(self.seed), **changes)
+
+    def compile(self) -> None:
+        """As ``train(compile=True)``: see ``agents.compile.compile_losses``."""
+        compile_losses(self.algorithm)
+
+    def update(self, count: int = 1, **update_options) -> dict[str, torch.Tensor]:
+        """``count`` updates on fresh batches; the last one's logs."""
+        logs: dict[str, torch.Tensor] = {}
+        for _ in range(count):
+            batch = self.data.sample(self.algorithm.batch_sizes, self.generator, self.algorithm.batch_keys)
+            with self.autocast:
+                logs = self.algorithm.update(batch, **update_options)
+        return logs
+
+    def evaluate(self, episodes: int, seed_base: int = EVAL_SEED_BASE) -> np.ndarray:
+        return evaluate(self.algorithm, self.data, self.dataset, episodes, seed_base)
+
+
 def _plot(history: list[dict], path: Path, title: str, diagnostics: tuple[str, ...] = ()) -> None:
     import matplotlib
 
@@ -169,12 +227,8 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
         raise ValueError("log='tensorboard' writes into the run folder: pass out_dir (imitate-train --out).")
     if log == "tensorboard":
         TensorBoardLog.writer_class()  # a missing library fails before anything is written
-    algorithm_cls = ALGORITHMS[name]
-    cfg = make_config(algorithm_cls, {**algorithm_cls.task_defaults(dataset.composition.task), **options})
-    torch.manual_seed(seed)
-    data = prepare(dataset, getattr(cfg, "standardize", False), getattr(cfg, "absorbing", False), device)
-    algorithm = algorithm_cls(data.obs_dim, data.act_dim, cfg, steps)
-    generator = torch.Generator(device=device).manual_seed(seed)
+    learner = Learner.build(name, dataset, steps=steps, seed=seed, device=device, precision=precision, **options)
+    algorithm, cfg = learner.algorithm, learner.config
     history: list[dict] = []
     step = 0
     out = Path(out_dir) if out_dir is not None else None
@@ -192,11 +246,11 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
                              f"{state['precision']}, compile={state.get('compile', False)}, {state['config']}); "
                              f"not resuming it with these options.")
         algorithm.load_state_dict(state["algorithm"])
-        generator.set_state(state["generator"])
+        learner.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         step, history = state["step"], state["history"]
     if compile:
-        compile_losses(algorithm)
+        learner.compile()
     board = None
     if log == "tensorboard":
         if not resume:  # events of a run killed before its first evaluation (prepare_out kept nothing else)
@@ -206,15 +260,12 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
     logs: dict[str, torch.Tensor] = {}
     bar = tqdm(total=steps, initial=step, desc=f"{name} on {dataset.name}", disable=not progress,
                dynamic_ncols=True)
-    autocast = update_precision(device, precision)
     while step < steps:
-        batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
-        with autocast:
-            logs = algorithm.update(batch)
+        logs = learner.update()
         step += 1
         bar.update(1)
         if step % eval_every == 0 or step == steps:
-            returns = evaluate(algorithm, data, dataset, eval_episodes)
+            returns = learner.evaluate(eval_episodes)
             row = {"step": step, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
                    "normalized_score": float(dataset.normalize_score(returns.mean())),
                    "d4rl_normalized_score": float(dataset.d4rl_normalize_score(returns.mean())),
@@ -229,7 +280,7 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
                 atomic_torch_save(checkpoints.with_integrity(
                     {"name": name, "config": dataclasses.asdict(cfg), "seed": seed,
                      "precision": precision, "compile": compile, "step": step,
-                     "algorithm": algorithm.state_dict(), "generator": generator.get_state(),
+                     "algorithm": algorithm.state_dict(), "generator": learner.generator.get_state(),
                      "torch_rng": torch.get_rng_state(), "history": history}, dataset), checkpoint)
     bar.close()
     if board is not None:

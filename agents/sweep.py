@@ -35,8 +35,8 @@ import numpy as np
 import torch
 
 from agents.cli import options_of
-from agents.data import prepare
-from agents.loop import evaluate, make_config, train
+from agents import checkpoint as checkpoints
+from agents.loop import Learner, make_config, train
 from agents.registry import ALGORITHMS
 from agents.table import write_table
 from imitate_data import DatasetError, DatasetSizes, atomic_write_text, list_datasets, load_dataset
@@ -180,13 +180,13 @@ def _report_progress(run: Run, after_step: int, stop: threading.Event, every: fl
 def final_evaluation(run: Run, dataset, episodes: int, seed_base: int = FINAL_SEED_BASE) -> np.ndarray:
     """Returns of the run's checkpointed policy over ``episodes`` seeded episodes, with the loop's
     own ``evaluate`` and the algorithm rebuilt as ``train`` builds it."""
-    algorithm_cls = ALGORITHMS[run.algorithm]
-    state = torch.load(run.run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
-    cfg = algorithm_cls.Config(**state["config"])  # as trained: task defaults and --set included
-    data = prepare(dataset, getattr(cfg, "standardize", False), getattr(cfg, "absorbing", False))
-    algorithm = algorithm_cls(data.obs_dim, data.act_dim, cfg, run.steps)
-    algorithm.load_state_dict(state["algorithm"])
-    return evaluate(algorithm, data, dataset, episodes, seed_base=seed_base)
+    checkpoint = run.run_dir / "checkpoint.pt"
+    state = checkpoints.load(checkpoint)
+    checkpoints.check_dataset(checkpoint, state, dataset)
+    # the config as trained (task defaults and --set included); deterministic actions draw no random numbers
+    learner = Learner.build(run.algorithm, dataset, steps=run.steps, seed=run.seed, **state["config"])
+    learner.algorithm.load_state_dict(state["algorithm"])
+    return learner.evaluate(episodes, seed_base=seed_base)
 
 
 def execute(run: Run) -> dict:

@@ -48,9 +48,8 @@ import numpy as np
 import torch
 
 from agents import ALGORITHMS
-from agents.data import prepare, transform
-from agents.compile import compile_losses
-from agents.loop import make_config, update_precision
+from agents.data import transform
+from agents.loop import Learner
 
 
 def small_dataset():
@@ -67,25 +66,20 @@ def small_dataset():
     return load_dataset("hopper-random+expert", sizes=sizes, progress=False)
 
 
-def ours(algorithm, data, updates: int, generator, autocast: bool = True) -> float:
+def ours(learner: Learner, updates: int) -> float:
     start = time.perf_counter()
-    for _ in range(updates):
-        batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
-        with update_precision("cpu", "bf16" if autocast else "fp32"):
-            algorithm.update(batch)
+    learner.update(updates)
     return updates / (time.perf_counter() - start)
 
 
-def useful_flops(algorithm, data, generator) -> int:
+def useful_flops(learner: Learner) -> int:
     """Matmul FLOPs of one update, forward and backward, counted by ``FlopCounterMode`` from the
     shapes of the mm/addmm/bmm/baddbmm calls it makes (2 m n k each); pointwise work is not
-    counted. Measured on an eager fp32 update of ``algorithm`` (the counts do not depend on
-    precision or compilation)."""
+    counted. Measured on an eager update (the counts do not depend on precision or compilation)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
     with FlopCounterMode(display=False) as counter:
-        algorithm.update(batch)
+        learner.update()
     return counter.get_total_flops()
 
 
@@ -102,6 +96,13 @@ def bf16_matmul_rate(seconds: float = 0.3, rows: int = 2048, width: int = 256) -
             a @ b
         n += 20
     return 2 * rows * width * width * n / (time.perf_counter() - start)
+
+
+def build_learner(name: str, dataset, steps: int) -> Learner:
+    """``name`` as ``train(precision="bf16")`` builds it, uncompiled; a discriminator-based method
+    without its pretraining phase, so that the agent's update is what is timed."""
+    options = {"disc_steps": 0} if "disc_steps" in ALGORITHMS[name].Config.__dataclass_fields__ else {}
+    return Learner.build(name, dataset, steps=steps, precision="bf16", **options)
 
 
 def as_corl(algorithm) -> None:
@@ -156,26 +157,22 @@ def d3rlpy_peers(dataset, updates: int, rounds: int) -> None:
     print(f"\n{'vs d3rlpy ' + d3rlpy.__version__:18s} {'batch':>6s} {'d3rlpy/s':>9s} {'+sampler':>9s} "
           f"{'ours fp32':>10s} {'ours bf16+c':>11s} {'fp32 ratio':>10s} {'bf16+c ratio':>12s}")
     for name, config_name, split in D3RLPY_PEERS:
-        cls = ALGORITHMS[name]
-        cfg = make_config(cls, {"disc_steps": 0} if "disc_steps" in cls.Config.__dataclass_fields__ else {})
-        batch_size = cfg.batch_size
+        fast = build_learner(name, dataset, 10 * updates)
+        eager = fast.twin(precision="fp32")
+        fast.compile()
+        batch_size = fast.config.batch_size
         peer_data = getattr(dataset, split).to_d3rlpy()
         peer = getattr(d3rlpy.algos, config_name)(batch_size=batch_size).create(device="cpu:0")
         peer.build_with_dataset(peer_data)
-        data = prepare(dataset, getattr(cfg, "standardize", False), getattr(cfg, "absorbing", False))
-        torch.manual_seed(0)
-        eager, fast = (cls(data.obs_dim, data.act_dim, cfg, 10 * updates) for _ in range(2))
-        compile_losses(fast)
-        generator = torch.Generator().manual_seed(0)
-        ours(fast, data, 3, generator)  # compilation, not timed
+        ours(fast, 3)  # compilation, not timed
         d3rlpy_rates(peer, peer_data, batch_size, 3)
         alone, sampled, fp32, bf16 = [], [], [], []
         for _ in range(rounds):
             a, b = d3rlpy_rates(peer, peer_data, batch_size, updates)
             alone.append(a)
             sampled.append(b)
-            fp32.append(ours(eager, data, updates, generator, autocast=False))
-            bf16.append(ours(fast, data, updates, generator))
+            fp32.append(ours(eager, updates))
+            bf16.append(ours(fast, updates))
         med = statistics.median
         print(f"{name + ' / ' + config_name[:-6]:18s} {batch_size:6d} {med(alone):9.1f} {med(sampled):9.1f} "
               f"{med(fp32):10.1f} {med(bf16):11.1f} {med(f / a for f, a in zip(fp32, alone)):9.2f}x "
@@ -200,25 +197,22 @@ def main() -> None:
     print(f"{'algorithm':18s} {'batch':>16s} {'reference/s':>12s} {'ours/s':>8s} {'ratio':>6s} "
           f"{'GFLOP/upd':>9s} {'GFLOP/s':>8s} {'bf16 mm GFLOP/s':>15s} {'of bf16':>7s}")
     for name in args.algorithms:
-        cls = ALGORITHMS[name]
-        # Discriminator-based methods: time the agent's update, not the pretraining phase.
-        cfg = make_config(cls, {"disc_steps": 0} if "disc_steps" in cls.Config.__dataclass_fields__ else {})
-        flags = getattr(cfg, "standardize", False), getattr(cfg, "absorbing", False)
-        data = prepare(dataset, *flags)
-        expert, offline, _, _ = transform(dataset, *flags)  # the same splits, as numpy
-        torch.manual_seed(0)
-        reference_algorithm, algorithm = (cls(data.obs_dim, data.act_dim, cfg, 10 * args.updates) for _ in range(2))
-        as_corl(reference_algorithm)
-        compile_losses(algorithm)
-        generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
-        ours(algorithm, data, 3, generator)  # compilation, not timed
-        flops = useful_flops(reference_algorithm, data, generator)
+        learner = build_learner(name, dataset, 10 * args.updates)
+        reference = learner.twin(precision="fp32")
+        as_corl(reference.algorithm)
+        learner.compile()
+        cfg = learner.config
+        # the same splits, as numpy
+        expert, offline, _, _ = transform(dataset, getattr(cfg, "standardize", False), getattr(cfg, "absorbing", False))
+        rng = np.random.default_rng(0)
+        ours(learner, 3)  # compilation, not timed
+        flops = useful_flops(reference)
         ref, fast, matmul = [], [], []
         for _ in range(args.rounds):
-            ref.append(corl_reference(reference_algorithm, expert, offline, args.updates, rng))
-            fast.append(ours(algorithm, data, args.updates, generator))
+            ref.append(corl_reference(reference.algorithm, expert, offline, args.updates, rng))
+            fast.append(ours(learner, args.updates))
             matmul.append(bf16_matmul_rate())
-        batch = "+".join(f"{v}" for v in algorithm.batch_sizes.values())
+        batch = "+".join(f"{v}" for v in learner.algorithm.batch_sizes.values())
         med = statistics.median
         ratio = med(f / r for f, r in zip(fast, ref))
         fraction = med(f * flops / m for f, m in zip(fast, matmul))  # per round: the core's speed cancels

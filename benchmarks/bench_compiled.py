@@ -16,28 +16,13 @@ import time
 
 import torch
 
-from agents import ALGORITHMS
-from agents.compile import compile_losses
-from agents.data import prepare
-from agents.loop import make_config, update_precision
+from agents.loop import Learner
 from imitate_data import load_dataset
 
 
-def build(name: str, data, cfg, compiled: tuple[str, ...]):
-    torch.manual_seed(0)
-    algorithm = ALGORITHMS[name](data.obs_dim, data.act_dim, cfg, 100_000)
-    algorithm.compiled = compiled
-    compile_losses(algorithm)
-    return algorithm, torch.Generator().manual_seed(0)
-
-
-def time_updates(algorithm, generator, data, count: int) -> float:
-    autocast = update_precision("cpu", "bf16")
+def time_updates(learner: Learner, count: int) -> float:
     start = time.perf_counter()
-    for _ in range(count):
-        batch = data.sample(algorithm.batch_sizes, generator, algorithm.batch_keys)
-        with autocast:
-            algorithm.update(batch)
+    learner.update(count)
     return time.perf_counter() - start
 
 
@@ -51,18 +36,22 @@ def main() -> None:
     torch.set_num_threads(1)
     dataset = load_dataset(args.dataset)
     for name in args.algorithms:
-        cls = ALGORITHMS[name]
-        cfg = make_config(cls, cls.task_defaults(dataset.composition.task))
-        data = prepare(dataset, getattr(cfg, "standardize", False), getattr(cfg, "absorbing", False))
-        variants = {"all compiled": cls.compiled} | {
-            f"{method} eager": tuple(m for m in cls.compiled if m != method) for method in cls.compiled}
-        runs = {label: build(name, data, cfg, compiled) for label, compiled in variants.items()}
-        for algorithm, generator in runs.values():
-            time_updates(algorithm, generator, data, getattr(cfg, "disc_steps", 0) + 40)
+        base = Learner.build(name, dataset, steps=100_000, seed=0, precision="bf16")
+        compiled = type(base.algorithm).compiled
+        variants = {"all compiled": compiled} | {
+            f"{method} eager": tuple(m for m in compiled if m != method) for method in compiled} | {"all eager": ()}
+        runs = {}
+        for label, methods in variants.items():
+            learner = base.twin()  # the same prepared data, networks drawn afresh from the seed
+            learner.algorithm.compiled = methods
+            learner.compile()
+            runs[label] = learner
+        for learner in runs.values():
+            time_updates(learner, getattr(base.config, "disc_steps", 0) + 40)
         seconds: dict[str, list[float]] = {label: [] for label in runs}
         for _ in range(args.rounds):
-            for label, (algorithm, generator) in runs.items():
-                seconds[label].append(time_updates(algorithm, generator, data, args.updates) / args.updates)
+            for label, learner in runs.items():
+                seconds[label].append(time_updates(learner, args.updates) / args.updates)
         print(f"{name}: all compiled {1e3 * statistics.median(seconds['all compiled']):.2f} ms per update")
         for label in list(runs)[1:]:
             ratio = statistics.median(e / c for e, c in zip(seconds[label], seconds["all compiled"]))

@@ -19,15 +19,14 @@ into ``agents.recoil.TASK_SETTINGS`` (the table prints them in that form).
 from __future__ import annotations
 
 import argparse
-import contextlib
+import dataclasses
 import json
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from agents.data import prepare
-from agents.compile import compile_losses
+from agents.loop import Learner
 from agents.recoil import TEMPERATURES, ReCOIL, critic_diverged
 from agents.sweep import write_json
 from imitate_data import atomic_torch_save, load_dataset
@@ -66,12 +65,10 @@ def run_setting(task: str, temperature: float, layernorm: bool, steps: int, reco
         if reason is not None or finished or not run:
             return {**result, "passed": reason is None and finished, "reason": reason}
     dataset = load_dataset(f"{task}-random+expert")
-    cfg = ReCOIL.Config(temperature=temperature, layernorm=layernorm)
-    torch.manual_seed(seed)
-    data = prepare(dataset, False, False, "cpu")
-    agent = ReCOIL(data.obs_dim, data.act_dim, cfg, steps)
-    compile_losses(agent)  # as train(compile=True), the setting of the Table 1 runs
-    generator = torch.Generator().manual_seed(seed)
+    # the dataclass defaults but for the setting tried, as the rule compares settings, not the task's choice
+    learner = Learner.build("recoil", dataset, steps=steps, seed=seed, precision=precision,
+                            **dataclasses.asdict(ReCOIL.Config(temperature=temperature, layernorm=layernorm)))
+    agent, cfg, generator = learner.algorithm, learner.config, learner.generator
     records = {"step": [], "critic_loss": [], "q_max_abs": [], "value_loss": [], "v_mean": [], "q_expert_mean": []}
     step = 0
     if checkpoint.exists():
@@ -80,8 +77,8 @@ def run_setting(task: str, temperature: float, layernorm: bool, steps: int, reco
         generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         step, records = state["step"], state["records"]
+    learner.compile()  # as train(compile=True), the setting of the Table 1 runs
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
     warmup = _warmup(cfg)
     reason = critic_diverged(records["step"], records["q_max_abs"], records["critic_loss"], cfg.expert_q, warmup)
     bar = tqdm(total=steps, initial=step, desc=f"{task} {name}", dynamic_ncols=True)
@@ -89,9 +86,7 @@ def run_setting(task: str, temperature: float, layernorm: bool, steps: int, reco
         sums = {k: 0.0 for k in ("critic_loss", "value_loss", "v_mean", "q_expert_mean")}
         q_max = 0.0
         for _ in range(record_every):
-            batch = data.sample(agent.batch_sizes, generator, agent.batch_keys)
-            with autocast:
-                logs = agent.update(batch, train_policy=False)
+            logs = learner.update(train_policy=False)
             for k in sums:
                 sums[k] += float(logs[k])
             q = float(logs["q_max_abs"])

@@ -24,10 +24,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from agents import ALGORITHMS
 from agents import checkpoint as checkpoints
-from agents.data import prepare
-from agents.loop import make_config, update_precision
+from agents.loop import Learner
 from imitate_data import atomic_file, load_dataset
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "recoil_weights"
@@ -44,14 +42,12 @@ def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, np.ndarray, n
     dataset = load_dataset(spec["dataset"])
     state = checkpoints.load(run / "checkpoint.pt")
     checkpoints.check_dataset(run / "checkpoint.pt", state, dataset)
-    cls = ALGORITHMS["recoil"]
-    cfg = make_config(cls, state["config"])
-    data = prepare(dataset)
-    algorithm = cls(data.obs_dim, data.act_dim, cfg, spec["steps"])
+    learner = Learner.build("recoil", dataset, steps=spec["steps"], precision=state["precision"], **state["config"])
+    algorithm = learner.algorithm
     algorithm.load_state_dict(state["algorithm"])
     offline = dataset.offline
     weights = []
-    with update_precision("cpu", state["precision"]):
+    with learner.autocast:
         for start in tqdm(range(0, len(offline.rewards), chunk), desc=f"weights at step {state['step']}"):
             obs = torch.as_tensor(np.array(offline.observations[start:start + chunk]))
             actions = torch.as_tensor(np.array(offline.actions[start:start + chunk]))
@@ -59,7 +55,7 @@ def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, np.ndarray, n
             _, w = algorithm.advantage_weights(obs, q, len(obs))
             weights.append(w.float().numpy())
     steps = episode_steps(np.asarray(offline.episode_starts), len(offline.rewards))
-    return (spec | {"checkpoint_step": state["step"], "cap": cfg.awr_max_weight}, np.concatenate(weights),
+    return (spec | {"checkpoint_step": state["step"], "cap": learner.config.awr_max_weight}, np.concatenate(weights),
             np.asarray(offline.is_expert), steps)
 
 

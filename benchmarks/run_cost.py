@@ -36,10 +36,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from agents import ALGORITHMS
-from agents.compile import compile_losses
-from agents.data import prepare
-from agents.loop import make_config, update_precision
+from agents.loop import Learner
 from agents.table import load_results
 from imitate_data import atomic_file, load_dataset
 
@@ -50,18 +47,13 @@ ANCHOR = ("recoil", "hopper")
 
 
 class Subject:
-    """One algorithm on one task, built as ``train`` builds it, with the loop's update body."""
+    """One algorithm on one task, built and stepped as ``train(precision="bf16", compile=True)`` does."""
 
     def __init__(self, name: str, dataset, steps: int):
-        cls = ALGORITHMS[name]
         self.name, self.task, self.dataset, self.steps = name, dataset.composition.task, dataset, steps
-        self.cfg = make_config(cls, cls.task_defaults(self.task))
-        torch.manual_seed(0)
-        self.data = prepare(dataset, getattr(self.cfg, "standardize", False), getattr(self.cfg, "absorbing", False))
-        self.algorithm = cls(self.data.obs_dim, self.data.act_dim, self.cfg, steps)
-        compile_losses(self.algorithm)
-        self.generator = torch.Generator().manual_seed(0)
-        self.autocast = update_precision("cpu", "bf16")
+        self.learner = Learner.build(name, dataset, steps=steps, seed=0, precision="bf16")
+        self.learner.compile()
+        self.cfg, self.algorithm, self.data = self.learner.config, self.learner.algorithm, self.learner.data
         self.disc_steps = getattr(self.cfg, "disc_steps", 0)
         self.pretraining_s = self.time_updates(self.disc_steps)
         self.env_step_s = 0.0
@@ -69,10 +61,7 @@ class Subject:
 
     def time_updates(self, count: int) -> float:
         start = time.perf_counter()
-        for _ in range(count):
-            batch = self.data.sample(self.algorithm.batch_sizes, self.generator, self.algorithm.batch_keys)
-            with self.autocast:
-                self.algorithm.update(batch)
+        self.learner.update(count)
         return time.perf_counter() - start
 
     def time_env_steps(self, count: int, seed: int = 0) -> float:
