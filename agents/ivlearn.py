@@ -31,6 +31,8 @@ class DualV(Algorithm):
     from the ratio ``f_p*'(y / alpha)`` (Eq. 9 / 58) by weighted BC (App. A.1.3, Method 1).
     Subclasses give the objective (``value_loss``) and the weights (``update``)."""
 
+    compiled = ("value_loss", "policy_loss")
+
     def __init__(self, obs_dim: int, act_dim: int, cfg, total_steps: int):
         super().__init__(obs_dim, act_dim, cfg, total_steps)
         self.f = get_divergence(cfg.divergence)
@@ -47,11 +49,15 @@ class DualV(Algorithm):
         loss_v.backward()
         self.value_opt.step()
         weights = weights_of()
-        loss_pi = weighted_log_likelihood_loss(self.policy, obs, actions, weights)
+        loss_pi = self.policy_loss(obs, actions, weights)
         self.policy_opt.zero_grad(set_to_none=True)
         loss_pi.backward()
         self.policy_opt.step()
         return loss_pi.detach(), weights
+
+    def policy_loss(self, obs: torch.Tensor, actions: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """Weighted BC, ``-E[w log pi(a|s)]`` (Eq. 45, Appendix A.1.3 Method 1)."""
+        return weighted_log_likelihood_loss(self.policy, obs, actions, weights)
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.policy.act(obs)

@@ -72,7 +72,7 @@ def test_fused_backward_gives_autograds_gradients():
         torch.testing.assert_close(p.grad, 2.0 * g, rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["bc", "iqlearn", "smodice", "recoil", "oril", "rce"])
+@pytest.mark.parametrize("name", ["bc", "iqlearn", "smodice", "recoil", "oril", "rce", "ivlearn", "recoil-eq15"])
 def test_compiled_losses_follow_the_eager_run(name, small_dataset, tmp_path):
     """compile=True changes float rounding only; a run resumes only with its own setting."""
     assert ALGORITHMS[name].compiled or ALGORITHMS[name].fused
