@@ -182,16 +182,22 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
         timed_algorithms = {next(r["algorithm"] for r in used if label(r) == a) for a, _, _ in timed}
         projected = {a: s for a, s in costs["summary"].items() if a not in timed_algorithms}
         if projected:
-            anchor = costs["anchor"]
-            lines += ["", "Projected for the methods without a timed run (`" + costs["command"] + "` wrote "
-                      "results/run_cost.json): each run's parts timed on each task's random+expert cell, in rounds "
-                      f"that also time {anchor['algorithm']} on {anchor['task']}, whose committed runs took "
-                      f"{anchor['wall_s'] / 3600:.2f} core-hours; a cost is that times the median over rounds of "
+            lines += ["", "Projected for the methods without a timed run (`benchmarks/run_cost.py`, results/run_cost.json): "
+                      "each run's parts timed on each task's random+expert cell, in rounds that also time an anchor "
+                      "method whose committed runs give its real cost; a cost is that times the median over rounds of "
                       "the run's projection over the anchor's:",
                       "", "| algorithm | core-hours per run, by task | core-hours for 36 runs |", "|---|---|---|"]
             lines += [f"| {a} | " + ", ".join(f"{t} {h:.2f}" for t, h in s["core_hours_per_run"].items())
                       + f" | {s['core_hours_36_runs']:.0f} |" for a, s in projected.items()
                       if s["core_hours_36_runs"] is not None]
+            measured_by: dict[str, list[str]] = {}
+            for a, s in projected.items():
+                for command in s["commands"]:
+                    measured_by.setdefault(command, []).append(a)
+            lines += ["", "Measured by:"] + [
+                f"- {', '.join(algorithms)}: `{command}` (anchor {costs['anchors'][command]['algorithm']} on "
+                f"{costs['anchors'][command]['task']}, {costs['anchors'][command]['wall_s'] / 3600:.2f} core-hours "
+                "per run)" for command, algorithms in measured_by.items()]
     rising = [(a, d) for (a, d), group in sorted(cells.items()) if a in columns and d in rows and still_rising(group)]
     lines += ["", "## Extensions", "",
               "Cells still rising at the last step by the protocol's rule (run to 300k steps for that method):", ""]

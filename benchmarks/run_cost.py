@@ -22,7 +22,8 @@ time times the median over rounds of its projection over the anchor's in the sam
     python benchmarks/run_cost.py [--algorithms recoil smodice oril rce bc ivlearn] [--tasks hopper ...]
 
 It writes ``results/run_cost.json``, which ``imitate-sweep table`` shows in its budget for the
-algorithms that have no timed 100k run yet.
+algorithms that have no timed 100k run yet. Measurements of the algorithms and tasks not named
+stay in the file as they were, each with the command and anchor that measured it.
 """
 from __future__ import annotations
 
@@ -98,6 +99,26 @@ def anchor_wall_s(results_root: Path, steps: int) -> float:
     return statistics.median(walls)
 
 
+def merged(path: Path, steps: int, rows: list[dict], anchors: dict[str, dict]) -> tuple[list[dict], dict[str, dict]]:
+    """``rows`` in place of the measurements of the same (algorithm, task) in the report at
+    ``path``, the others kept with the command that measured them, and the anchors of the
+    commands left: a method is measured again, after a change of its speed, without timing every
+    other one."""
+    try:
+        previous = json.loads(path.read_text())
+    except FileNotFoundError:
+        return rows, anchors
+    if previous["steps"] != steps:
+        raise SystemExit(f"{path} projects runs of {previous['steps']} steps, not {steps}: pass another --out")
+    # a report written before its rows named their command had one command and one anchor
+    previous_anchors = previous.get("anchors") or {previous["command"]: previous["anchor"]}
+    by_key = {(r["algorithm"], r["task"]): {"command": previous.get("command"), **r} for r in previous["measurements"]}
+    by_key.update({(r["algorithm"], r["task"]): r for r in rows})
+    rows = list(by_key.values())
+    commands = dict.fromkeys(r["command"] for r in rows)
+    return rows, {c: anchors[c] if c in anchors else previous_anchors[c] for c in commands}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--algorithms", nargs="*", default=["recoil", "smodice", "oril", "rce", "bc", "ivlearn"])
@@ -142,20 +163,22 @@ def main() -> None:
     for row in rows:
         print(f"{row['algorithm']:10s} {row['task']:12s} {1e3 * statistics.median(row['update_s']):9.2f} "
               f"{row['pretraining_s']:10.1f} {1e3 * row['env_step_s']:11.3f} {row['core_hours']:10.2f}")
+    command = "python benchmarks/run_cost.py " + " ".join(
+        f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
+        for k, v in vars(args).items() if k != "out")
+    rows, anchors = merged(args.out, args.steps, [row | {"command": command} for row in rows], {command: {
+        "algorithm": ANCHOR[0], "task": ANCHOR[1], "wall_s": wall, "update_s": anchor.update_s}})
     summary = {}
-    for name in args.algorithms:
+    for name in dict.fromkeys(r["algorithm"] for r in rows):
         per_task = {r["task"]: r["core_hours"] for r in rows if r["algorithm"] == name}
         # 36 runs = 3 cells x 3 seeds on each of the four tasks
         total = 9 * sum(per_task.values()) if len(per_task) == 4 else None
-        summary[name] = {"core_hours_per_run": per_task, "core_hours_36_runs": total}
+        summary[name] = {"core_hours_per_run": per_task, "core_hours_36_runs": total,
+                         "commands": list(dict.fromkeys(r["command"] for r in rows if r["algorithm"] == name))}
         print(f"{name}: core-hours per run " + ", ".join(f"{t} {h:.2f}" for t, h in per_task.items())
               + (f"; 36 runs {total:.0f}" if total is not None else ""))
-    report = {"command": "python benchmarks/run_cost.py " + " ".join(
-                  f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
-                  for k, v in vars(args).items() if k != "out"),
-              "steps": args.steps, "anchor": {"algorithm": ANCHOR[0], "task": ANCHOR[1], "wall_s": wall,
-                                              "update_s": anchor.update_s},
-              "torch_version": torch.__version__, "measurements": rows, "summary": summary}
+    report = {"steps": args.steps, "torch_version": torch.__version__, "measurements": rows, "summary": summary,
+              "anchors": anchors}
     with atomic_file(args.out) as tmp:
         Path(tmp).write_text(json.dumps(report, indent=1) + "\n")
     print(f"wrote {args.out}")

@@ -63,13 +63,20 @@ def test_disagreement_needs_more_than_both_error_bars():
 
 
 def test_the_budget_projects_the_methods_without_a_timed_run():
-    costs = {"steps": 20_000, "command": "python benchmarks/run_cost.py",
-             "anchor": {"algorithm": "recoil", "task": "hopper", "wall_s": 2520.0},
-             "summary": {"recoil": {"core_hours_per_run": {"hopper": 0.7}, "core_hours_36_runs": None},
+    first, second = "python benchmarks/run_cost.py", "python benchmarks/run_cost.py --algorithms ivlearn"
+    costs = {"steps": 20_000,
+             "anchors": {first: {"algorithm": "recoil", "task": "hopper", "wall_s": 2520.0},
+                         second: {"algorithm": "recoil", "task": "hopper", "wall_s": 2556.0}},
+             "summary": {"recoil": {"core_hours_per_run": {"hopper": 0.7}, "core_hours_36_runs": None,
+                                    "commands": [first]},
                          "oril": {"core_hours_per_run": {"hopper": 0.2, "halfcheetah": 0.25, "walker2d": 0.25,
-                                                         "ant": 0.3}, "core_hours_36_runs": 9.0}}}
+                                                         "ant": 0.3}, "core_hours_36_runs": 9.0, "commands": [first]},
+                         "ivlearn": {"core_hours_per_run": {"hopper": 0.3, "halfcheetah": 0.25, "walker2d": 0.25,
+                                                            "ant": 0.3}, "core_hours_36_runs": 9.9, "commands": [second]}}}
     md = markdown([result(s, [1, 2]) for s in range(3)], 20_000, datasets=["hopper-random+expert"],
                   notes={"costs": costs})
     budget_section = md.split("## Budget")[1].split("## Extensions")[0]
     assert "| oril | hopper 0.20, halfcheetah 0.25, walker2d 0.25, ant 0.30 | 9 |" in budget_section
     assert "| recoil | hopper" not in budget_section  # timed by its own runs
+    assert f"- oril: `{first}` (anchor recoil on hopper, 0.70 core-hours per run)" in budget_section
+    assert f"- ivlearn: `{second}` (anchor recoil on hopper, 0.71 core-hours per run)" in budget_section
