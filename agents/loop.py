@@ -47,6 +47,16 @@ def make_config(algorithm: type[Algorithm], options: dict) -> object:
     return algorithm.Config(**check_options(algorithm.Config, options, algorithm.name))
 
 
+def algorithm_class(name: str) -> type[Algorithm]:
+    """The algorithm registered as ``name``, or an error that lists the close names."""
+    if name not in ALGORITHMS:
+        close = difflib.get_close_matches(name, ALGORITHMS, n=3, cutoff=0.4)
+        raise ValueError(f"Unknown algorithm {name!r}"
+                         + (f"; did you mean {', '.join(close)}?" if close else "")
+                         + f" Algorithms: {', '.join(ALGORITHMS)}.")
+    return ALGORITHMS[name]
+
+
 def evaluate(algorithm: Algorithm, data: TrainingData, dataset: ImitationDataset, episodes: int,
              seed_base: int = EVAL_SEED_BASE) -> np.ndarray:
     """Undiscounted returns of deterministic actions over ``episodes`` seeded episodes."""
@@ -83,7 +93,7 @@ class Learner:
     @classmethod
     def build(cls, name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, device: str = "cpu",
               precision: str = "fp32", **options) -> Learner:
-        algorithm_cls = ALGORITHMS[name]
+        algorithm_cls = algorithm_class(name)
         config = make_config(algorithm_cls, {**algorithm_cls.task_defaults(dataset.composition.task), **options})
         torch.manual_seed(seed)
         data = prepare(dataset, getattr(config, "standardize", False), getattr(config, "absorbing", False), device)
@@ -213,11 +223,7 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
     ``log="tensorboard"`` also writes every logged scalar as TensorBoard events in
     ``<out_dir>/tensorboard/`` (extra ``tensorboard``); ``log.csv`` and ``curve.png`` are written
     either way."""
-    if name not in ALGORITHMS:
-        close = difflib.get_close_matches(name, ALGORITHMS, n=3, cutoff=0.4)
-        raise ValueError(f"Unknown algorithm {name!r}"
-                         + (f"; did you mean {', '.join(close)}?" if close else "")
-                         + f" Algorithms: {', '.join(ALGORITHMS)}.")
+    algorithm_class(name)
     if precision not in ("fp32", "bf16"):
         raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
     check_run_arguments(steps=steps, seed=seed, eval_every=eval_every, eval_episodes=eval_episodes)

@@ -1,6 +1,8 @@
-"""agents/loop.py's logs: TensorBoard events beside the default log.csv and curve.png."""
+"""agents/loop.py: the logs (TensorBoard events beside the default log.csv and curve.png), the
+update's precision context and ``Learner``, the loop's algorithm as benchmarks build it."""
 from __future__ import annotations
 
+import copy
 import sys
 
 import pytest
@@ -92,3 +94,37 @@ def test_a_network_stepped_inside_an_update_is_seen_with_its_new_weights_under_b
     with torch.no_grad():
         expected = torch.nn.functional.linear(x.bfloat16(), layer.weight.bfloat16(), layer.bias.bfloat16())
     assert torch.equal(after, expected) and not torch.equal(before, after)
+
+
+def same_state(a, b) -> bool:
+    """Nested state dicts equal, tensors bit for bit."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same_state(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(same_state(x, y) for x, y in zip(a, b))
+    return torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b
+
+
+def test_a_learner_updates_as_train_does_and_its_twin_starts_where_it_started(small_dataset):
+    from agents.loop import Learner
+
+    learner = Learner.build("rce", small_dataset, steps=6, seed=2, batch_size=64)
+    twin = learner.twin(precision="bf16")
+    assert twin.data is learner.data and (learner.precision, twin.precision) == ("fp32", "bf16")
+    start = copy.deepcopy(learner.algorithm.state_dict())  # state_dict holds the live tensors
+    logs = learner.update(6)
+    trained = train("rce", small_dataset, steps=6, eval_every=6, eval_episodes=1, progress=False, seed=2,
+                    batch_size=64)
+    assert trained[-1]["critic_loss"] == float(logs["critic_loss"])  # the same batches and updates
+    fresh = learner.twin()
+    assert same_state(fresh.algorithm.state_dict(), start)  # networks drawn again from the seed
+    assert not same_state(learner.algorithm.state_dict(), start)
+    fresh.update(6)  # and the same batches again
+    assert same_state(fresh.algorithm.state_dict(), learner.algorithm.state_dict())
+
+
+def test_a_learner_of_an_unknown_algorithm_names_the_close_ones(small_dataset):
+    from agents.loop import Learner
+
+    with pytest.raises(ValueError, match="Unknown algorithm 'rec'.*did you mean"):
+        Learner.build("rec", small_dataset, steps=1)
