@@ -194,10 +194,11 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
             for a, s in projected.items():
                 for command in s["commands"]:
                     measured_by.setdefault(command, []).append(a)
-            lines += ["", "Measured by:"] + [
-                f"- {', '.join(algorithms)}: `{command}` (anchor {costs['anchors'][command]['algorithm']} on "
-                f"{costs['anchors'][command]['task']}, {costs['anchors'][command]['wall_s'] / 3600:.2f} core-hours "
-                "per run)" for command, algorithms in measured_by.items()]
+            lines += ["", "Measured by:"]
+            for command, algorithms in measured_by.items():
+                anchor = costs["anchors"][command]
+                lines.append(f"- {', '.join(algorithms)}: `{command}` (anchor {anchor['algorithm']} on "
+                             f"{anchor['task']}, {anchor['wall_s'] / 3600:.2f} core-hours per run)")
     rising = [(a, d) for (a, d), group in sorted(cells.items()) if a in columns and d in rows and still_rising(group)]
     lines += ["", "## Extensions", "",
               "Cells still rising at the last step by the protocol's rule (run to 300k steps for that method):", ""]

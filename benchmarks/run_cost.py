@@ -51,11 +51,9 @@ class Subject:
     """One algorithm on one task, built and stepped as ``train(precision="bf16", compile=True)`` does."""
 
     def __init__(self, name: str, dataset, steps: int):
-        self.name, self.task, self.dataset, self.steps = name, dataset.composition.task, dataset, steps
         self.learner = Learner.build(name, dataset, steps=steps, seed=0, precision="bf16")
         self.learner.compile()
-        self.cfg, self.algorithm, self.data = self.learner.config, self.learner.algorithm, self.learner.data
-        self.disc_steps = getattr(self.cfg, "disc_steps", 0)
+        self.disc_steps = getattr(self.learner.config, "disc_steps", 0)
         self.pretraining_s = self.time_updates(self.disc_steps)
         self.env_step_s = 0.0
         self.update_s: list[float] = []
@@ -67,23 +65,25 @@ class Subject:
 
     def time_env_steps(self, count: int, seed: int = 0) -> float:
         """Seconds per environment step of deterministic actions, as ``agents.loop.evaluate`` acts."""
-        with self.data.wrap_env(self.dataset.make_env()) as env, torch.no_grad():
+        learner = self.learner
+        with learner.data.wrap_env(learner.dataset.make_env()) as env, torch.no_grad():
             obs, _ = env.reset(seed=seed)
             start = time.perf_counter()
             for _ in range(count):
-                action = self.algorithm.act(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
+                action = learner.algorithm.act(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
                 obs, _, terminated, truncated, _ = env.step(action.clip(-1.0, 1.0))
                 if terminated or truncated:
                     obs, _ = env.reset()
             return (time.perf_counter() - start) / count
 
     def projected_s(self, update_s: float) -> float:
-        return (self.pretraining_s + (self.steps - self.disc_steps) * update_s
+        return (self.pretraining_s + (self.learner.steps - self.disc_steps) * update_s
                 + EVALUATION_EPISODES * EPISODE_STEPS * self.env_step_s)
 
     def record(self) -> dict:
-        return {"algorithm": self.name, "task": self.task, "dataset": self.dataset.name,
-                "config": dataclasses.asdict(self.cfg), "disc_steps": self.disc_steps,
+        learner = self.learner
+        return {"algorithm": learner.name, "task": learner.dataset.composition.task, "dataset": learner.dataset.name,
+                "config": dataclasses.asdict(learner.config), "disc_steps": self.disc_steps,
                 "pretraining_s": self.pretraining_s, "update_s": self.update_s, "env_step_s": self.env_step_s,
                 "projected_s": self.projected_s(statistics.median(self.update_s))}
 
@@ -110,13 +110,11 @@ def merged(path: Path, steps: int, rows: list[dict], anchors: dict[str, dict]) -
         return rows, anchors
     if previous["steps"] != steps:
         raise SystemExit(f"{path} projects runs of {previous['steps']} steps, not {steps}: pass another --out")
-    # a report written before its rows named their command had one command and one anchor
-    previous_anchors = previous.get("anchors") or {previous["command"]: previous["anchor"]}
-    by_key = {(r["algorithm"], r["task"]): {"command": previous.get("command"), **r} for r in previous["measurements"]}
+    by_key = {(r["algorithm"], r["task"]): r for r in previous["measurements"]}
     by_key.update({(r["algorithm"], r["task"]): r for r in rows})
     rows = list(by_key.values())
     commands = dict.fromkeys(r["command"] for r in rows)
-    return rows, {c: anchors[c] if c in anchors else previous_anchors[c] for c in commands}
+    return rows, {c: anchors[c] if c in anchors else previous["anchors"][c] for c in commands}
 
 
 def main() -> None:
