@@ -14,6 +14,7 @@ import csv
 import dataclasses
 import difflib
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -57,15 +58,20 @@ def algorithm_class(name: str) -> type[Algorithm]:
     return ALGORITHMS[name]
 
 
-def evaluate(algorithm: Algorithm, data: TrainingData, dataset: ImitationDataset, episodes: int,
-             seed_base: int = EVAL_SEED_BASE) -> np.ndarray:
-    """Undiscounted returns of deterministic actions over ``episodes`` seeded episodes."""
+def policy_action(algorithm: Algorithm) -> Callable[[np.ndarray], np.ndarray]:
+    """The action ``algorithm`` takes in an environment: deterministic, clipped to the action box."""
     @torch.no_grad()
     def act(obs: np.ndarray) -> np.ndarray:
         return np.clip(algorithm.act(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy(), -1.0, 1.0)
 
+    return act
+
+
+def evaluate(algorithm: Algorithm, data: TrainingData, dataset: ImitationDataset, episodes: int,
+             seed_base: int = EVAL_SEED_BASE) -> np.ndarray:
+    """Undiscounted returns of deterministic actions over ``episodes`` seeded episodes."""
     with data.wrap_env(dataset.make_env()) as env:
-        return episode_returns(env, act, episodes, seed_base)
+        return episode_returns(env, policy_action(algorithm), episodes, seed_base)
 
 
 @dataclasses.dataclass

@@ -177,12 +177,17 @@ def _report_progress(run: Run, after_step: int, stop: threading.Event, every: fl
                       f"(D4RL {float(row['d4rl_normalized_score']):.1f})", flush=True)
 
 
-def final_evaluation(run: Run, dataset, episodes: int, seed_base: int = FINAL_SEED_BASE) -> np.ndarray:
-    """Returns of the run's checkpointed policy over ``episodes`` seeded episodes, with the loop's
-    own ``evaluate`` and the algorithm rebuilt as ``train`` builds it."""
+def trained_state(run: Run, dataset) -> dict:
+    """The run's checkpoint, checked (container, digest, and that it was trained on ``dataset``)."""
     checkpoint = run.run_dir / "checkpoint.pt"
     state = checkpoints.load(checkpoint)
     checkpoints.check_dataset(checkpoint, state, dataset)
+    return state
+
+
+def final_evaluation(run: Run, dataset, state: dict, episodes: int, seed_base: int = FINAL_SEED_BASE) -> np.ndarray:
+    """Returns of the policy in the run's checkpointed ``state`` (``trained_state``) over ``episodes``
+    seeded episodes, with the loop's own ``evaluate`` and the algorithm rebuilt as ``train`` builds it."""
     # the config as trained (task defaults and --set included); deterministic actions draw no random numbers
     learner = Learner.build(run.algorithm, dataset, steps=run.steps, seed=run.seed, **state["config"])
     learner.algorithm.load_state_dict(state["algorithm"])
@@ -206,9 +211,7 @@ def execute(run: Run) -> dict:
                 "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds")},
                run.run_dir / "worker.json")  # who holds the run now: `status` shows it
     checkpoint = run.run_dir / "checkpoint.pt"
-    resumed_from = 0
-    if checkpoint.exists():
-        resumed_from = torch.load(checkpoint, map_location="cpu", weights_only=True)["step"]
+    resumed_from = checkpoints.load(checkpoint)["step"] if checkpoint.exists() else 0
     print(f"{run.label}: {'resuming at step ' + str(resumed_from) if resumed_from else 'starting'} "
           f"(pid {os.getpid()} on {socket.gethostname()})", flush=True)
     try:
@@ -229,13 +232,14 @@ def execute(run: Run) -> dict:
         stop.set()
         reporter.join()
 
+    state = trained_state(run, dataset)
     final = None
     if run.final_episodes:
         cached = _read_json(run.run_dir / "final.json")
         if cached is not None and cached["episodes"] == run.final_episodes:
             returns = np.array(cached["returns"])
         else:
-            returns = final_evaluation(run, dataset, run.final_episodes)
+            returns = final_evaluation(run, dataset, state, run.final_episodes)
             write_json({"episodes": run.final_episodes, "returns": returns.tolist()}, run.run_dir / "final.json")
         final = {"episodes": run.final_episodes, "seed_base": FINAL_SEED_BASE,
                  "return_mean": float(returns.mean()), "return_std": float(returns.std()),
@@ -246,7 +250,7 @@ def execute(run: Run) -> dict:
     last = history[-1]
     return {**run.spec(), "dataset_key": run.dataset_key,
             # the config the run trained with: the algorithm's task defaults and --set applied
-            "config": torch.load(checkpoint, map_location="cpu", weights_only=True)["config"],
+            "config": state["config"],
             "last_evaluation": {k: last[k] for k in ("step", "normalized_score", "d4rl_normalized_score")},
             "final_evaluation": final,
             "evaluations": history,

@@ -37,7 +37,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from agents.loop import Learner
+from agents.loop import Learner, policy_action
 from agents.table import load_results
 from imitate_data import atomic_file, load_dataset
 
@@ -66,12 +66,12 @@ class Subject:
     def time_env_steps(self, count: int, seed: int = 0) -> float:
         """Seconds per environment step of deterministic actions, as ``agents.loop.evaluate`` acts."""
         learner = self.learner
-        with learner.data.wrap_env(learner.dataset.make_env()) as env, torch.no_grad():
+        act = policy_action(learner.algorithm)
+        with learner.data.wrap_env(learner.dataset.make_env()) as env:
             obs, _ = env.reset(seed=seed)
             start = time.perf_counter()
             for _ in range(count):
-                action = learner.algorithm.act(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
-                obs, _, terminated, truncated, _ = env.step(action.clip(-1.0, 1.0))
+                obs, _, terminated, truncated, _ = env.step(act(obs))
                 if terminated or truncated:
                     obs, _ = env.reset()
             return (time.perf_counter() - start) / count

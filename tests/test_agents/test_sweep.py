@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import shutil
 import signal
 import sys
@@ -15,7 +16,8 @@ import torch
 
 from agents import ALGORITHMS
 from agents.loop import EVAL_SEED_BASE
-from agents.sweep import final_evaluation, main, plan, run_sweep
+from agents.checkpoint import CheckpointError
+from agents.sweep import execute, final_evaluation, main, plan, run_sweep, trained_state
 from agents.table import paper_scores
 from helpers import SMALL
 from imitate_data import list_datasets
@@ -114,8 +116,21 @@ def test_a_killed_worker_is_retried_and_resumes_to_the_uninterrupted_result(whol
 def test_the_final_evaluation_rebuilds_the_trained_policy(whole, small_dataset):
     _, runs = whole
     run = runs[1]  # bc-all on standardised observations
-    returns = final_evaluation(run, small_dataset, run.eval_episodes, seed_base=EVAL_SEED_BASE)
+    returns = final_evaluation(run, small_dataset, trained_state(run, small_dataset), run.eval_episodes,
+                               seed_base=EVAL_SEED_BASE)
     assert returns.mean() == read(run)["evaluations"][-1]["return_mean"]
+
+
+def test_a_damaged_checkpoint_is_refused_before_a_run_resumes_from_it(whole, tmp_path):
+    _, runs = whole
+    run = dataclasses.replace(runs[0], runs_root=tmp_path / "runs", results_root=tmp_path / "results")
+    shutil.copytree(runs[0].run_dir, run.run_dir)
+    checkpoint = run.run_dir / "checkpoint.pt"
+    state = torch.load(checkpoint, weights_only=True)
+    state["step"] -= 100  # a step other than the one its sha256 was taken with
+    torch.save(state, checkpoint)
+    with pytest.raises(CheckpointError, match=re.escape(str(checkpoint)) + ".*do not match the sha256.*--overwrite"):
+        execute(run)
 
 
 def test_other_settings_never_reuse_a_result(whole):
