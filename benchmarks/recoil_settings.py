@@ -1,20 +1,23 @@
-"""Per-task settings of ``recoil`` by the authors' rule, from critic-only runs (no policy, no evaluation).
+"""Settings of ``recoil`` by the authors' rule, from critic-only runs (no policy, no evaluation).
 
     python benchmarks/recoil_settings.py --tasks hopper halfcheetah walker2d ant [--steps 100000]
+    python benchmarks/recoil_settings.py --datasets walker2d-medium+expert
 
 The released README's rule: raise the V loss temperature through 2.5, 5, 10, 20 until the Q
 functions stop diverging. V and Q never read the policy, so ``ReCOIL.update(train_policy=False)``
 follows the V/Q trajectory of a full run, and no evaluation return is ever looked at. For each
-task (on ``<task>-random+expert``, seed 0) settings are tried in the order layernorm off, then
-on (only where no temperature passes without it), temperatures ascending; a setting stops at
-the first record where ``agents.recoil.critic_diverged`` fails, and the first that holds for
-``--steps`` updates is the task's choice. Records every ``--record-every`` updates: the mean
+dataset (``--tasks`` names ``<task>-random+expert``, where ``agents.recoil.TASK_SETTINGS`` was
+chosen; ``--datasets`` any other, for a cell whose Table 1 critics diverged under its task's
+setting), seed 0, settings are tried in the order layernorm off, then on (only where no
+temperature passes without it), temperatures ascending; a setting stops at the first record
+where ``agents.recoil.critic_diverged`` fails, and the first that holds for ``--steps`` updates
+is the dataset's choice. Records every ``--record-every`` updates: the mean
 critic loss over the interval and the largest max |Q| of the target twin on any batch in it.
 
 Each setting is a resumable unit (checkpoint under runs/recoil_settings/, result JSON under
-results/recoil_settings/<task>/): rerunning the command continues where it stopped. Writes
-results/recoil_settings/table.md and one figure per task; the chosen settings are to be copied
-into ``agents.recoil.TASK_SETTINGS`` (the table prints them in that form).
+results/recoil_settings/<dataset>/): rerunning the command continues where it stopped. Writes
+results/recoil_settings/table.md and one figure per dataset; the random+expert choices are to be
+copied into ``agents.recoil.TASK_SETTINGS`` (the table prints them in that form).
 """
 from __future__ import annotations
 
@@ -40,20 +43,20 @@ def setting_name(temperature: float, layernorm: bool) -> str:
     return f"temp{temperature:g}-ln{int(layernorm)}"
 
 
-def result_path(task: str, temperature: float, layernorm: bool) -> Path:
-    return RESULTS / task / f"{setting_name(temperature, layernorm)}.json"
+def result_path(dataset: str, temperature: float, layernorm: bool) -> Path:
+    return RESULTS / dataset / f"{setting_name(temperature, layernorm)}.json"
 
 
 def _warmup(cfg: ReCOIL.Config) -> int:
     return round(1 / ((1 - cfg.gamma) * cfg.tau))
 
 
-def run_setting(task: str, temperature: float, layernorm: bool, steps: int, record_every: int,
+def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: int, record_every: int,
                 precision: str, seed: int = 0, run: bool = True) -> dict:
     """Critic-only updates until the rule fails or ``steps``; resumable. ``run=False`` only
     judges the stored result. Returns the result."""
-    name, path = setting_name(temperature, layernorm), result_path(task, temperature, layernorm)
-    checkpoint = RUNS / task / name / "checkpoint.pt"
+    name, path = setting_name(temperature, layernorm), result_path(dataset_name, temperature, layernorm)
+    checkpoint = RUNS / dataset_name / name / "checkpoint.pt"
     if path.exists():
         # A result is judged again by the rule as it is now: one that no longer fails and has
         # updates left continues from its checkpoint (or starts over without one).
@@ -64,7 +67,7 @@ def run_setting(task: str, temperature: float, layernorm: bool, steps: int, reco
         finished = bool(rec["step"]) and rec["step"][-1] >= steps
         if reason is not None or finished or not run:
             return {**result, "passed": reason is None and finished, "reason": reason}
-    dataset = load_dataset(f"{task}-random+expert")
+    dataset = load_dataset(dataset_name)
     # the dataclass defaults but for the setting tried, as the rule compares settings, not the task's choice
     learner = Learner.build("recoil", dataset, steps=steps, seed=seed, precision=precision,
                             **dataclasses.asdict(ReCOIL.Config(temperature=temperature, layernorm=layernorm)))
@@ -81,7 +84,7 @@ def run_setting(task: str, temperature: float, layernorm: bool, steps: int, reco
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
     warmup = _warmup(cfg)
     reason = critic_diverged(records["step"], records["q_max_abs"], records["critic_loss"], cfg.expert_q, warmup)
-    bar = tqdm(total=steps, initial=step, desc=f"{task} {name}", dynamic_ncols=True)
+    bar = tqdm(total=steps, initial=step, desc=f"{dataset_name} {name}", dynamic_ncols=True)
     while step < steps and reason is None:
         sums = {k: 0.0 for k in ("critic_loss", "value_loss", "v_mean", "q_expert_mean")}
         q_max = 0.0
@@ -102,23 +105,23 @@ def run_setting(task: str, temperature: float, layernorm: bool, steps: int, reco
         atomic_torch_save({"algorithm": agent.state_dict(), "generator": generator.get_state(),
                            "torch_rng": torch.get_rng_state(), "step": step, "records": records}, checkpoint)
     bar.close()
-    result = {"task": task, "dataset": dataset.name, "temperature": temperature, "layernorm": layernorm,
-              "seed": seed, "precision": precision, "steps": steps, "record_every": record_every,
+    result = {"task": dataset.composition.task, "dataset": dataset.name, "temperature": temperature,
+              "layernorm": layernorm, "seed": seed, "precision": precision, "steps": steps, "record_every": record_every,
               "passed": reason is None, "reason": reason, "records": records}
     write_json(result, path)
     return result
 
 
-def choose(task: str, steps: int, record_every: int, precision: str,
+def choose(dataset: str, steps: int, record_every: int, precision: str,
            run: bool = True) -> tuple[dict | None, list[dict]]:
-    """The task's settings in the rule's order up to the first that passes; ``run=False`` only
+    """The dataset's settings in the rule's order up to the first that passes; ``run=False`` only
     reads finished results (and stops at the first missing one)."""
     tried = []
     for layernorm in (False, True):
         for temperature in TEMPERATURES:
-            if not run and not result_path(task, temperature, layernorm).exists():
+            if not run and not result_path(dataset, temperature, layernorm).exists():
                 return None, tried
-            result = run_setting(task, temperature, layernorm, steps, record_every, precision, run=run)
+            result = run_setting(dataset, temperature, layernorm, steps, record_every, precision, run=run)
             tried.append(result)
             if result["passed"]:
                 return result, tried
@@ -127,7 +130,7 @@ def choose(task: str, steps: int, record_every: int, precision: str,
     return None, tried
 
 
-def plot(task: str, tried: list[dict]) -> None:
+def plot(dataset: str, tried: list[dict]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -143,11 +146,11 @@ def plot(task: str, tried: list[dict]) -> None:
     ax_loss.set_yscale("log")
     for ax, title in ((ax_q, "max |Q| of the target twin"), (ax_loss, "critic loss")):
         ax.set_xlabel("critic updates")
-        ax.set_title(f"{task}-random+expert: {title}", fontsize=9)
+        ax.set_title(f"{dataset}: {title}", fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(RESULTS / f"{task}.png", dpi=100)
+    fig.savefig(RESULTS / f"{dataset}.png", dpi=100)
     plt.close(fig)
 
 
@@ -158,7 +161,7 @@ def _outcome(result: dict) -> str:
 
 
 def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], command: str) -> None:
-    lines = ["# recoil: per-task settings by the divergence rule (critic-only runs)", "",
+    lines = ["# recoil: settings by the divergence rule (critic-only runs)", "",
              f"Command: `{command}`", "",
              "Rule (`agents.recoil.critic_diverged`, checked at every record): max |Q| of the target twin stays "
              "finite; the critic loss does not grow tenfold over the last half; after the warm-up of "
@@ -166,39 +169,44 @@ def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], co
              "warm-up too, is not above 1.1 x 200 while up over 1.25x on the half-way record. Settings tried in order (layernorm off "
              "first, temperatures 2.5, 5, 10, 20); each stops at the first record that fails. No policy is "
              "trained and no return is evaluated.", "",
-             "| task | setting | outcome | critic updates | final critic loss | max max-abs-Q |", "|---|---|---|---|---|---|"]
-    for task, results in tried.items():
+             "| dataset | setting | outcome | critic updates | final critic loss | max max-abs-Q |", "|---|---|---|---|---|---|"]
+    for dataset, results in tried.items():
         for r in results:
             rec = r["records"]
-            lines.append(f"| {task} | {setting_name(r['temperature'], r['layernorm'])} | "
+            lines.append(f"| {dataset} | {setting_name(r['temperature'], r['layernorm'])} | "
                          f"{_outcome(r)} | {rec['step'][-1] if rec['step'] else 0} | "
                          f"{rec['critic_loss'][-1]:.3g} | {max(rec['q_max_abs']):.1f} |")
-    lines += ["", "Chosen (`agents.recoil.TASK_SETTINGS`):", "", "```python"]
-    lines += [f"{task!r}: {{'temperature': {r['temperature']}, 'layernorm': {r['layernorm']}}},"
-              if r else f"# {task}: " + ("in progress" if tried[task] and tried[task][-1]["reason"] is None
-                                         else "no setting passed") for task, r in chosen.items()]
-    lines += ["```", ""] + [f"![{task}]({task}.png)" for task in tried]
+    lines += ["", "Chosen (by dataset; `agents.recoil.TASK_SETTINGS` holds each task's random+expert choice):", "",
+              "```python"]
+    lines += [f"{dataset!r}: {{'temperature': {r['temperature']}, 'layernorm': {r['layernorm']}}},"
+              if r else f"# {dataset}: " + ("in progress" if tried[dataset] and tried[dataset][-1]["reason"] is None
+                                            else "no setting passed") for dataset, r in chosen.items()]
+    lines += ["```", ""] + [f"![{dataset}]({dataset}.png)" for dataset in tried]
     (RESULTS / "table.md").write_text("\n".join(lines) + "\n")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tasks", nargs="+", default=["hopper", "halfcheetah", "walker2d", "ant"])
+    parser.add_argument("--tasks", nargs="*", default=[], help="each task's random+expert dataset")
+    parser.add_argument("--datasets", nargs="*", default=[], help="any other dataset, e.g. walker2d-medium+expert")
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--record-every", type=int, default=5000)
     parser.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
     args = parser.parse_args()
+    datasets = [f"{task}-random+expert" for task in args.tasks] + args.datasets
+    if not datasets:
+        parser.error("name --tasks or --datasets")
     torch.set_num_threads(1)
     chosen, tried = {}, {}
-    for task in args.tasks:
-        chosen[task], tried[task] = choose(task, args.steps, args.record_every, args.precision)
-        plot(task, tried[task])
-    # The table covers every task with results on disk, so runs of one task per core share it.
-    for task_dir in sorted(p for p in RESULTS.iterdir() if p.is_dir()):
-        if task_dir.name not in tried:
-            chosen[task_dir.name], tried[task_dir.name] = choose(task_dir.name, args.steps, args.record_every,
-                                                                 args.precision, run=False)
-    write_table(chosen, tried, "python benchmarks/recoil_settings.py --tasks " + " ".join(tried)
+    for dataset in datasets:
+        chosen[dataset], tried[dataset] = choose(dataset, args.steps, args.record_every, args.precision)
+        plot(dataset, tried[dataset])
+    # The table covers every dataset with results on disk, so runs of one dataset per core share it.
+    for folder in sorted(p for p in RESULTS.iterdir() if p.is_dir()):
+        if folder.name not in tried:
+            chosen[folder.name], tried[folder.name] = choose(folder.name, args.steps, args.record_every,
+                                                             args.precision, run=False)
+    write_table(chosen, tried, "python benchmarks/recoil_settings.py --datasets " + " ".join(tried)
                 + f" --steps {args.steps} --record-every {args.record_every} --precision {args.precision}")
     print((RESULTS / "table.md").read_text())
 
