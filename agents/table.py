@@ -5,12 +5,14 @@ Reads JSON only (no Ray, no checkpoints), so it runs anywhere the results are, e
 ``git pull`` of results made on a cluster."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from agents.recoil import ReCOIL, critic_diverged
 from imitate_data import atomic_file, list_datasets
 
 PAPER_TABLE = Path(__file__).with_name("paper_table1.json")
@@ -68,6 +70,30 @@ def still_rising(group: list[dict]) -> bool:
     last = [r["evaluations"][-1]["normalized_score"] for r in group]
     before = [r["evaluations"][-2]["normalized_score"] for r in group]
     return float(np.mean(last) - np.mean(before)) > float(np.std(last))
+
+
+def critic_divergence(result: dict) -> str | None:
+    """Why a ``recoil`` run's critic diverged by the settings rule (``agents.recoil.critic_diverged``)
+    applied, as the rule is, at every record (the first that fails is the one given) on the critic
+    statistics the run logged at each periodic evaluation (the critic loss and max |Q| of one
+    batch), or None. Those records are coarser than the rule's critic-only ones (one batch every
+    10k updates, not the largest of 5k batches), so the rule's growth test (max |Q| up 1.25x on
+    its half-way record) is left out: on one batch's maximum it fires on noise (it would flag
+    seed 0 on ant-random+expert, where the critic-only rule passed). What remains (not finite,
+    the loss up tenfold, max |Q| over ten times its bound) says the task's setting does not hold
+    on this dataset for this seed; no flag proves nothing finer."""
+    evaluations = result["evaluations"]
+    if result["algorithm"] != "recoil" or not all("q_max_abs" in e for e in evaluations):
+        return None
+    config = dataclasses.asdict(ReCOIL.Config()) | result.get("config", {})
+    warmup = round(1 / ((1 - config["gamma"]) * config["tau"]))
+    steps, q_max_abs, critic_loss = ([e[k] for e in evaluations] for k in ("step", "q_max_abs", "critic_loss"))
+    for end in range(1, len(evaluations) + 1):
+        reason = critic_diverged(steps[:end], q_max_abs[:end], critic_loss[:end], config["expert_q"], warmup,
+                                 growth=math.inf)
+        if reason is not None:
+            return reason
+    return None
 
 
 def budget(results: list[dict], steps: int) -> list[tuple[str, int, float]]:
@@ -203,6 +229,12 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
     lines += ["", "## Extensions", "",
               "Cells still rising at the last step by the protocol's rule (run to 300k steps for that method):", ""]
     lines += [f"- {d}, {a}" for a, d in rising] or ["- none"]
+    diverged = [(d, r, critic_divergence(r)) for d in rows for a in columns for r in cells.get((a, d), [])]
+    lines += ["", "## Critics that diverged", "",
+              "Runs whose logged critic statistics (at each periodic evaluation) fail the divergence rule that "
+              "chose the settings on random+expert (`agents.recoil.critic_diverged`, without its growth test, "
+              "which one batch's max |Q| is too noisy for): on these datasets the task's setting does not hold.", ""]
+    lines += [f"- {d}, {label(r)}, seed {r['seed']}: {why}" for d, r, why in diverged if why] or ["- none"]
     checks = notes.get("checks", {})
     apart = [(a, d, cells[(a, d)]) for d in rows for a in columns
              if (a, d) in cells and (a, d) in paper and disagrees(cells[(a, d)], paper[(a, d)])]

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from agents.table import budget, disagrees, markdown, still_rising
+from agents.table import budget, critic_divergence, disagrees, markdown, still_rising
 
 
 def result(seed: int, curve: list[float], wall: float = 3600.0, resumed: int | None = None,
@@ -80,3 +80,24 @@ def test_the_budget_projects_the_methods_without_a_timed_run():
     assert "| recoil | hopper" not in budget_section  # timed by its own runs
     assert f"- oril: `{first}` (anchor recoil on hopper, 0.70 core-hours per run)" in budget_section
     assert f"- ivlearn: `{second}` (anchor recoil on hopper, 0.71 core-hours per run)" in budget_section
+
+
+def with_critic(run: dict, q_max_abs: list[float], critic_loss: list[float]) -> dict:
+    for evaluation, q, loss in zip(run["evaluations"], q_max_abs, critic_loss):
+        evaluation.update(q_max_abs=q, critic_loss=loss)
+    return run
+
+
+def test_a_run_whose_logged_critic_fails_the_settings_rule_is_listed():
+    # after the warm-up of 1 / ((1 - 0.99) 0.005) = 20k updates, max |Q| over ten times the bound of 200
+    grown = with_critic(result(0, [5] * 10), [210, 270, 420, 710, 1460, 2370, 3200, 3300, 3400, 3630], [50] * 10)
+    # up 1.7x on its half-way record past the warm-up: the growth test, left out on one batch's maximum
+    held = with_critic(result(1, [5] * 10), [210, 270, 300, 200, 300, 290, 280, 340, 270, 270], [300] * 10)
+    assert critic_divergence(grown) == "max |Q| = 2370.0 > 2000 at step 60000"
+    assert critic_divergence(held) is None
+    assert critic_divergence(result(2, [5] * 10)) is None  # a baseline's log has no critic statistics
+    md = markdown([grown, held], 100_000, datasets=["hopper-random+expert"])
+    section = md.split("## Critics that diverged")[1].split("##")[0]
+    assert "- hopper-random+expert, recoil (bf16, compiled), seed 0: max |Q| = 2370.0 > 2000 at step 60000" in section
+    assert "seed 1" not in section
+    assert "- none" in markdown([held], 100_000, datasets=["hopper-random+expert"]).split("## Critics that diverged")[1]
