@@ -106,8 +106,8 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
                            "torch_rng": torch.get_rng_state(), "step": step, "records": records}, checkpoint)
     bar.close()
     result = {"task": dataset.composition.task, "dataset": dataset.name, "temperature": temperature,
-              "layernorm": layernorm, "seed": seed, "precision": precision, "steps": steps, "record_every": record_every,
-              "passed": reason is None, "reason": reason, "records": records}
+              "layernorm": layernorm, "seed": seed, "precision": precision, "steps": steps,
+              "record_every": record_every, "passed": reason is None, "reason": reason, "records": records}
     write_json(result, path)
     return result
 
