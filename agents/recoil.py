@@ -58,6 +58,12 @@ TASK_SETTINGS: dict[str, dict] = {
 TEMPERATURES = (2.5, 5.0, 10.0, 20.0)  # the released README's ladder: raise until Q stops diverging
 
 
+def critic_warmup(gamma: float, tau: float) -> int:
+    """The divergence rule's warm-up in updates: the horizon 1 / (1 - gamma) times the target
+    twin's lag 1 / tau (20k for 0.99 and 0.005)."""
+    return round(1 / ((1 - gamma) * tau))
+
+
 def critic_diverged(steps: list[int], q_max_abs: list[float], critic_loss: list[float],
                     expert_q: float = 200.0, warmup: int = 20_000, growth: float = 1.25) -> str | None:
     """The released README's rule ("raise the temperature until the Q functions stop diverging")

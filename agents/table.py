@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.recoil import ReCOIL, critic_diverged
+from agents.recoil import ReCOIL, critic_diverged, critic_warmup
 from imitate_data import atomic_file, list_datasets
 
 PAPER_TABLE = Path(__file__).with_name("paper_table1.json")
@@ -86,10 +86,10 @@ def critic_divergence(result: dict) -> str | None:
     if result["algorithm"] != "recoil" or not all("q_max_abs" in e for e in evaluations):
         return None
     config = dataclasses.asdict(ReCOIL.Config()) | result.get("config", {})
-    warmup = round(1 / ((1 - config["gamma"]) * config["tau"]))
     steps, q_max_abs, critic_loss = ([e[k] for e in evaluations] for k in ("step", "q_max_abs", "critic_loss"))
     for end in range(1, len(evaluations) + 1):
-        reason = critic_diverged(steps[:end], q_max_abs[:end], critic_loss[:end], config["expert_q"], warmup,
+        reason = critic_diverged(steps[:end], q_max_abs[:end], critic_loss[:end], config["expert_q"],
+                                 critic_warmup(config["gamma"], config["tau"]),
                                  growth=math.inf)
         if reason is not None:
             return reason

@@ -30,7 +30,7 @@ import torch
 from tqdm import tqdm
 
 from agents.loop import Learner
-from agents.recoil import TEMPERATURES, ReCOIL, critic_diverged
+from agents.recoil import TEMPERATURES, ReCOIL, critic_diverged, critic_warmup
 from agents.sweep import write_json
 from imitate_data import atomic_torch_save, load_dataset
 
@@ -47,10 +47,6 @@ def result_path(dataset: str, temperature: float, layernorm: bool) -> Path:
     return RESULTS / dataset / f"{setting_name(temperature, layernorm)}.json"
 
 
-def _warmup(cfg: ReCOIL.Config) -> int:
-    return round(1 / ((1 - cfg.gamma) * cfg.tau))
-
-
 def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: int, record_every: int,
                 precision: str, seed: int = 0, run: bool = True) -> dict:
     """Critic-only updates until the rule fails or ``steps``; resumable. ``run=False`` only
@@ -61,9 +57,9 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
         # A result is judged again by the rule as it is now: one that no longer fails and has
         # updates left continues from its checkpoint (or starts over without one).
         result = json.loads(path.read_text())
-        rec = result["records"]
-        reason = critic_diverged(rec["step"], rec["q_max_abs"], rec["critic_loss"], ReCOIL.Config.expert_q,
-                                 _warmup(ReCOIL.Config()))
+        rec, defaults = result["records"], ReCOIL.Config()
+        reason = critic_diverged(rec["step"], rec["q_max_abs"], rec["critic_loss"], defaults.expert_q,
+                                 critic_warmup(defaults.gamma, defaults.tau))
         finished = bool(rec["step"]) and rec["step"][-1] >= steps
         if reason is not None or finished or not run:
             return {**result, "passed": reason is None and finished, "reason": reason}
@@ -82,7 +78,7 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
         step, records = state["step"], state["records"]
     learner.compile()  # as train(compile=True), the setting of the Table 1 runs
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
-    warmup = _warmup(cfg)
+    warmup = critic_warmup(cfg.gamma, cfg.tau)
     reason = critic_diverged(records["step"], records["q_max_abs"], records["critic_loss"], cfg.expert_q, warmup)
     bar = tqdm(total=steps, initial=step, desc=f"{dataset_name} {name}", dynamic_ncols=True)
     while step < steps and reason is None:
