@@ -174,9 +174,13 @@ def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], co
                          f"{rec['critic_loss'][-1]:.3g} | {max(rec['q_max_abs']):.1f} |")
     lines += ["", "Chosen (by dataset; `agents.recoil.TASK_SETTINGS` holds each task's random+expert choice):", "",
               "```python"]
+    # "no setting passed" only once every setting in the rule's order has failed; a dataset whose
+    # read-only pass stopped at a missing or unfinished result is still in progress
+    settings_in_order = 2 * len(TEMPERATURES)
     lines += [f"{dataset!r}: {{'temperature': {r['temperature']}, 'layernorm': {r['layernorm']}}},"
-              if r else f"# {dataset}: " + ("in progress" if tried[dataset] and tried[dataset][-1]["reason"] is None
-                                            else "no setting passed") for dataset, r in chosen.items()]
+              if r else f"# {dataset}: " + ("no setting passed" if len(tried[dataset]) == settings_in_order
+                                            and all(t["reason"] for t in tried[dataset]) else "in progress")
+              for dataset, r in chosen.items()]
     lines += ["```", ""] + [f"![{dataset}]({dataset}.png)" for dataset in tried]
     (RESULTS / "table.md").write_text("\n".join(lines) + "\n")
 
