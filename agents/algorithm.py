@@ -63,8 +63,9 @@ class Algorithm(Stateful):
     batch_keys: tuple[str, ...] = BATCH_KEYS  # the fields of the expert and offline batches it reads
 
     @classmethod
-    def task_defaults(cls, task: str) -> dict:
-        """Config values for ``task`` that replace the dataclass defaults (before user options)."""
+    def dataset_defaults(cls, task: str, dataset: str) -> dict:
+        """Config values for ``dataset`` (a dataset of ``task``) that replace the dataclass
+        defaults (before user options)."""
         return {}
 
     def update(self, batch: dict) -> dict[str, torch.Tensor]:

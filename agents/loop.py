@@ -27,7 +27,7 @@ from agents.compile import compile_losses
 from agents.data import TrainingData, prepare
 from agents.options import check_options, check_run_arguments
 from agents.registry import ALGORITHMS
-from imitate_data import ImitationDataset, atomic_file, atomic_torch_save, episode_returns
+from imitate_data import Composition, ImitationDataset, atomic_file, atomic_torch_save, episode_returns
 
 EVAL_SEED_BASE = 10_000
 
@@ -40,6 +40,12 @@ def update_precision(device: str, precision: str) -> contextlib.AbstractContextM
     if precision != "bf16":
         return contextlib.nullcontext()
     return torch.autocast(device.split(":")[0], dtype=torch.bfloat16, cache_enabled=False)
+
+
+def resolved_config(algorithm: type[Algorithm], composition: Composition, options: dict) -> object:
+    """The config a run of ``algorithm`` on ``composition``'s dataset trains with: the dataclass
+    defaults, then the algorithm's defaults for that dataset, then the user's ``options``."""
+    return make_config(algorithm, {**algorithm.dataset_defaults(composition.task, composition.name), **options})
 
 
 def make_config(algorithm: type[Algorithm], options: dict) -> object:
@@ -100,7 +106,7 @@ class Learner:
     def build(cls, name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, device: str = "cpu",
               precision: str = "fp32", **options) -> Learner:
         algorithm_cls = algorithm_class(name)
-        config = make_config(algorithm_cls, {**algorithm_cls.task_defaults(dataset.composition.task), **options})
+        config = resolved_config(algorithm_cls, dataset.composition, options)
         torch.manual_seed(seed)
         data = prepare(dataset, getattr(config, "standardize", False), getattr(config, "absorbing", False), device)
         return cls(name, dataset, config, data, algorithm_cls(data.obs_dim, data.act_dim, config, steps),

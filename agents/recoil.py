@@ -46,14 +46,18 @@ def recoil_extraction_weights(w_expert: torch.Tensor, w_offline: torch.Tensor, b
 
 
 # Per-task settings of ``recoil`` chosen by the authors' rule (``critic_diverged``) from critic-only
-# runs, never from evaluation returns: benchmarks/recoil_settings.py, evidence in
-# results/recoil_settings/. A user's ``--set temperature=...`` still overrides.
+# runs on each task's random+expert dataset, never from evaluation returns:
+# benchmarks/recoil_settings.py, evidence in results/recoil_settings/. A user's
+# ``--set temperature=...`` still overrides.
 TASK_SETTINGS: dict[str, dict] = {
     "ant": {"temperature": 2.5, "layernorm": False},
     "halfcheetah": {"temperature": 5.0, "layernorm": True},
     "hopper": {"temperature": 2.5, "layernorm": False},
     "walker2d": {"temperature": 2.5, "layernorm": False},
 }
+# The same rule run again on a dataset whose Table 1 critics diverged under its task's setting
+# (``agents.table.critic_divergence``): its choice there replaces the task's.
+DATASET_SETTINGS: dict[str, dict] = {}
 
 TEMPERATURES = (2.5, 5.0, 10.0, 20.0)  # the released README's ladder: raise until Q stops diverging
 
@@ -126,7 +130,7 @@ class ReCOIL(Algorithm):
     variable, V is a Gumbel/linex regression onto min Q (reverse KL, semi-gradient), and the
     policy is advantage-weighted BC on the mixture half. Output layers of V and Q compute in
     float32 under bf16 autocast (``FP32Linear``). The per-task temperature and LayerNorm come
-    from ``TASK_SETTINGS``."""
+    from ``TASK_SETTINGS``, or ``DATASET_SETTINGS`` where the rule chose apart for one dataset."""
 
     Config = ReCOILConfig
     name = "recoil"
@@ -155,8 +159,8 @@ class ReCOIL(Algorithm):
         self.batch_sizes = {"offline": cfg.batch_size, "expert": cfg.batch_size}
 
     @classmethod
-    def task_defaults(cls, task: str) -> dict:
-        return dict(TASK_SETTINGS.get(task, {}))
+    def dataset_defaults(cls, task: str, dataset: str) -> dict:
+        return {**TASK_SETTINGS.get(task, {}), **DATASET_SETTINGS.get(dataset, {})}
 
     @torch.no_grad()
     def target_q(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

@@ -36,10 +36,11 @@ import torch
 
 from agents.cli import options_of
 from agents import checkpoint as checkpoints
-from agents.loop import Learner, make_config, train
+from agents.loop import Learner, make_config, resolved_config, train
 from agents.registry import ALGORITHMS
 from agents.table import write_table
-from imitate_data import DatasetError, DatasetSizes, atomic_write_text, list_datasets, load_dataset
+from imitate_data import (DatasetError, DatasetSizes, atomic_write_text, list_datasets, load_dataset,
+                          parse_dataset_name)
 
 RUNS_ROOT = Path("runs") / "sweep"  # checkpoints and logs: not committed (runs/ is gitignored)
 RESULTS_ROOT = Path("results") / "runs"  # one JSON per finished run: committed
@@ -103,6 +104,12 @@ class Run:
                 "sizes": None if self.sizes.is_canonical else dataclasses.asdict(self.sizes)}
         return json.loads(json.dumps(spec))  # tuples -> lists, as they read back from a file
 
+    def config(self) -> dict:
+        """The algorithm config the run trains with (its dataset's defaults and ``options``
+        applied), as JSON values: the ``config`` of its result."""
+        config = resolved_config(ALGORITHMS[self.algorithm], parse_dataset_name(self.dataset), self.options)
+        return json.loads(json.dumps(dataclasses.asdict(config)))
+
 
 def write_json(obj: object, path: Path) -> None:
     """``obj`` as indented JSON, written atomically (never a half-written file)."""
@@ -117,13 +124,18 @@ def _read_json(path: Path):
 
 
 def conflict(run: Run) -> str | None:
-    """Why ``run`` cannot reuse its result file or run folder (made with other settings), or None."""
+    """Why ``run`` cannot reuse its result file or run folder (made with other settings), or None.
+    A result also records the config it trained with, which must be the one the run would
+    train with now: a changed default (``agents.recoil.DATASET_SETTINGS``) makes the result
+    another run's. (A run folder's checkpoint is checked against the config by ``train``.)"""
     for path, recorded in ((run.result_path, _read_json(run.result_path)),
                            (run.run_dir / "run.json", _read_json(run.run_dir / "run.json"))):
         if recorded is None:
             continue
-        spec = run.spec()
-        differ = [f"{k}={recorded.get(k)!r} there, {v!r} here" for k, v in spec.items() if recorded.get(k) != v]
+        differ = [f"{k}={recorded.get(k)!r} there, {v!r} here" for k, v in run.spec().items() if recorded.get(k) != v]
+        if path == run.result_path:
+            config, there = run.config(), recorded.get("config") or {}
+            differ += [f"config {k}={there.get(k)!r} there, {v!r} here" for k, v in config.items() if there.get(k) != v]
         if differ:
             return (f"{path} was made with other settings ({'; '.join(differ)}): move it away or pass "
                     f"other --results/--runs folders.")

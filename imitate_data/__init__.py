@@ -17,15 +17,16 @@ from imitate_data.errors import DatasetError
 from imitate_data.files import atomic_file, atomic_torch_save, atomic_write_text, check_folder
 from imitate_data.nn import (LOG_STD_MAX, LOG_STD_MIN, FP32Linear, TwinQ, gaussian_log_density, orthogonal_init,
                              tanh_log_det)
-from imitate_data.registry import DatasetSizes, list_datasets
+from imitate_data.registry import Composition, DatasetSizes, list_datasets
+from imitate_data.registry import parse_name as parse_dataset_name
 from imitate_data.sources.minari import robotics_datasets
 from imitate_data.transitions import BATCH_KEYS, TorchTransitions, Transitions
 from imitate_data.wrappers import AbsorbingState, NormalizedScore, StandardizeObservation, add_absorbing_state
 
 __all__ = [
-    "BATCH_KEYS", "AbsorbingState", "DatasetError", "DatasetSizes", "EnvironmentUnavailable", "ImitationDataset", "NormalizedScore",
-    "StandardizeObservation", "TorchTransitions", "Transitions", "add_absorbing_state", "build_dataset",
-    "list_datasets", "load_dataset", "robotics_datasets",
+    "BATCH_KEYS", "AbsorbingState", "Composition", "DatasetError", "DatasetSizes", "EnvironmentUnavailable",
+    "ImitationDataset", "NormalizedScore", "StandardizeObservation", "TorchTransitions", "Transitions", "add_absorbing_state", "build_dataset",
+    "list_datasets", "load_dataset", "parse_dataset_name", "robotics_datasets",
     # shared with agents (see above)
     "FP32Linear", "LOG_STD_MAX", "LOG_STD_MIN", "TwinQ", "atomic_file", "atomic_torch_save", "atomic_write_text",
     "check_folder", "episode_returns", "gaussian_log_density", "orthogonal_init", "tanh_log_det",

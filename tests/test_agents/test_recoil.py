@@ -10,7 +10,7 @@ import torch
 from agents import train
 from agents.discriminator import Discriminator, DiscriminatorOptions
 from agents.networks import TwinQ, ValueNet
-from agents.recoil import TASK_SETTINGS, ReCOIL, critic_diverged
+from agents.recoil import DATASET_SETTINGS, TASK_SETTINGS, ReCOIL, critic_diverged
 
 
 def _shift_output_bias(module: torch.nn.Module, value: float) -> None:
@@ -80,8 +80,9 @@ def test_divergence_rule():
     assert critic_diverged(steps, [150, 180, 199, 210], [5000, 400, 45, 60]) is None  # falling is fine
 
 
-def test_task_settings_apply_and_user_options_win(small_dataset, monkeypatch):
-    monkeypatch.setitem(TASK_SETTINGS, small_dataset.composition.task, {"temperature": 10.0, "layernorm": True})
+def test_task_then_dataset_settings_apply_and_user_options_win(small_dataset, monkeypatch):
+    composition = small_dataset.composition
+    monkeypatch.setitem(TASK_SETTINGS, composition.task, {"temperature": 10.0, "layernorm": True})
     kwargs = dict(steps=2, eval_every=2, eval_episodes=1, progress=False, batch_size=32)
     seen = []
     original = ReCOIL.__init__
@@ -93,8 +94,11 @@ def test_task_settings_apply_and_user_options_win(small_dataset, monkeypatch):
     monkeypatch.setattr(ReCOIL, "__init__", spy)
     train("recoil", small_dataset, **kwargs)
     train("recoil", small_dataset, temperature=2.5, **kwargs)
-    assert (seen[0].temperature, seen[0].layernorm) == (10.0, True)
-    assert (seen[1].temperature, seen[1].layernorm) == (2.5, True)
+    monkeypatch.setitem(DATASET_SETTINGS, composition.name, {"temperature": 20.0})
+    monkeypatch.setitem(DATASET_SETTINGS, f"{composition.task}-other+expert", {"temperature": 5.0})
+    train("recoil", small_dataset, **kwargs)
+    train("recoil", small_dataset, layernorm=False, **kwargs)
+    assert [(cfg.temperature, cfg.layernorm) for cfg in seen] == [(10.0, True), (2.5, True), (20.0, True), (20.0, False)]
 
 
 def test_diagnostics_are_logged_and_drawn(small_dataset, tmp_path):

@@ -140,6 +140,16 @@ def test_other_settings_never_reuse_a_result(whole):
         run_sweep(other, progress=False)
 
 
+def test_a_changed_dataset_default_never_reuses_a_result(whole, monkeypatch):
+    root, runs = whole
+    bc = ALGORITHMS["bc"]
+    assert runs[0].config()["batch_size"] != 64
+    monkeypatch.setattr(bc, "dataset_defaults", classmethod(
+        lambda cls, task, dataset: {"batch_size": 64} if dataset == "hopper-random+expert" else {}))
+    with pytest.raises(ValueError, match=r"made with other settings \(config batch_size=\d+ there, 64 here\)"):
+        run_sweep(runs, progress=False)
+
+
 def test_status_without_ray(whole, monkeypatch, capsys):
     root, runs = whole
     shutil.copytree(runs[0].run_dir, runs[0].run_dir.with_name(f"seed1-{STEPS}"))  # a checkpoint, no result
