@@ -200,7 +200,7 @@ def trained_state(run: Run, dataset) -> dict:
 def final_evaluation(run: Run, dataset, state: dict, episodes: int, seed_base: int = FINAL_SEED_BASE) -> np.ndarray:
     """Returns of the policy in the run's checkpointed ``state`` (``trained_state``) over ``episodes``
     seeded episodes, with the loop's own ``evaluate`` and the algorithm rebuilt as ``train`` builds it."""
-    # the config as trained (task defaults and --set included); deterministic actions draw no random numbers
+    # the config as trained (dataset defaults and --set included); deterministic actions draw no random numbers
     learner = Learner.build(run.algorithm, dataset, steps=run.steps, seed=run.seed, **state["config"])
     learner.algorithm.load_state_dict(state["algorithm"])
     return learner.evaluate(episodes, seed_base=seed_base)
@@ -261,7 +261,7 @@ def execute(run: Run) -> dict:
     commit, dirty = _git_commit()
     last = history[-1]
     return {**run.spec(), "dataset_key": run.dataset_key,
-            # the config the run trained with: the algorithm's task defaults and --set applied
+            # the config the run trained with: the algorithm's dataset defaults and --set applied
             "config": state["config"],
             "last_evaluation": {k: last[k] for k in ("step", "normalized_score", "d4rl_normalized_score")},
             "final_evaluation": final,
