@@ -56,8 +56,11 @@ TASK_SETTINGS: dict[str, dict] = {
     "walker2d": {"temperature": 2.5, "layernorm": False},
 }
 # The same rule run again on a dataset whose Table 1 critics diverged under its task's setting
-# (``agents.table.critic_divergence``): its choice there replaces the task's.
-DATASET_SETTINGS: dict[str, dict] = {}
+# (``agents.table.critic_divergence``): its choice there replaces the task's. The Table 1 runs
+# made under the task's setting are kept in results/superseded/.
+DATASET_SETTINGS: dict[str, dict] = {
+    "walker2d-medium+expert": {"temperature": 5.0, "layernorm": False},
+}
 
 TEMPERATURES = (2.5, 5.0, 10.0, 20.0)  # the released README's ladder: raise until Q stops diverging
 

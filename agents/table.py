@@ -50,8 +50,10 @@ def last_three(result: dict, scale: str) -> float:
 
 PROTOCOL = """Protocol (issue 17). Methods: `recoil` (the Table 1 method, per-task settings of
 `agents.recoil.TASK_SETTINGS` chosen by the divergence rule from critic-only runs, never from
-returns), `smodice`, `oril`, `rce` with the released hyperparameters; reference rows `bc`
-(expert split) and `ivlearn`. 100k gradient steps per run (the released code runs 1M),
+returns, or per dataset in `agents.recoil.DATASET_SETTINGS` where its critics diverged under its
+task's setting and the rule chose again on that dataset; those first runs are in
+results/superseded/), `smodice`, `oril`, `rce` with the released hyperparameters; reference rows
+`bc` (expert split) and `ivlearn`. 100k gradient steps per run (the released code runs 1M),
 learning-rate schedules spanning the run, an evaluation every 10k steps over 10 episodes and a
 final evaluation over 50 seeded episodes; seeds 0, 1, 2 per cell; bf16 autocast with float32
 value heads (issue 18: scores unchanged against fp32 on hopper). A cell whose mean curve is

@@ -17,7 +17,8 @@ critic loss over the interval and the largest max |Q| of the target twin on any 
 Each setting is a resumable unit (checkpoint under runs/recoil_settings/, result JSON under
 results/recoil_settings/<dataset>/): rerunning the command continues where it stopped. Writes
 results/recoil_settings/table.md and one figure per dataset; the random+expert choices are to be
-copied into ``agents.recoil.TASK_SETTINGS`` (the table prints them in that form).
+copied into ``agents.recoil.TASK_SETTINGS``, the others into ``agents.recoil.DATASET_SETTINGS`` (the
+table prints them in that form).
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ from tqdm import tqdm
 from agents.loop import Learner
 from agents.recoil import TEMPERATURES, ReCOIL, critic_diverged, critic_warmup
 from agents.sweep import write_json
-from imitate_data import atomic_torch_save, load_dataset
+from imitate_data import atomic_torch_save, list_datasets, load_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results" / "recoil_settings"
@@ -172,7 +173,8 @@ def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], co
             lines.append(f"| {dataset} | {setting_name(r['temperature'], r['layernorm'])} | "
                          f"{_outcome(r)} | {rec['step'][-1] if rec['step'] else 0} | "
                          f"{rec['critic_loss'][-1]:.3g} | {max(rec['q_max_abs']):.1f} |")
-    lines += ["", "Chosen (by dataset; `agents.recoil.TASK_SETTINGS` holds each task's random+expert choice):", "",
+    lines += ["", "Chosen (by dataset; `agents.recoil.TASK_SETTINGS` holds each task's random+expert choice, "
+              "`agents.recoil.DATASET_SETTINGS` the others):", "",
               "```python"]
     # "no setting passed" only once every setting in the rule's order has failed; a dataset whose
     # read-only pass stopped at a missing or unfinished result is still in progress
@@ -206,6 +208,8 @@ def main() -> None:
         if folder.name not in tried:
             chosen[folder.name], tried[folder.name] = choose(folder.name, args.steps, args.record_every,
                                                              args.precision, run=False)
+    order = sorted(tried, key=lambda name: list_datasets().index(name))  # task by task, as Table 1
+    chosen, tried = {d: chosen[d] for d in order}, {d: tried[d] for d in order}
     write_table(chosen, tried, "python benchmarks/recoil_settings.py --datasets " + " ".join(tried)
                 + f" --steps {args.steps} --record-every {args.record_every} --precision {args.precision}")
     print((RESULTS / "table.md").read_text())
