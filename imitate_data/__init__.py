@@ -25,8 +25,8 @@ from imitate_data.wrappers import AbsorbingState, NormalizedScore, StandardizeOb
 
 __all__ = [
     "BATCH_KEYS", "AbsorbingState", "Composition", "DatasetError", "DatasetSizes", "EnvironmentUnavailable",
-    "ImitationDataset", "NormalizedScore", "StandardizeObservation", "TorchTransitions", "Transitions", "add_absorbing_state", "build_dataset",
-    "list_datasets", "load_dataset", "parse_dataset_name", "robotics_datasets",
+    "ImitationDataset", "NormalizedScore", "StandardizeObservation", "TorchTransitions", "Transitions",
+    "add_absorbing_state", "build_dataset", "list_datasets", "load_dataset", "parse_dataset_name", "robotics_datasets",
     # shared with agents (see above)
     "FP32Linear", "LOG_STD_MAX", "LOG_STD_MIN", "TwinQ", "atomic_file", "atomic_torch_save", "atomic_write_text",
     "check_folder", "episode_returns", "gaussian_log_density", "orthogonal_init", "tanh_log_det",

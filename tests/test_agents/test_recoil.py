@@ -98,7 +98,8 @@ def test_task_then_dataset_settings_apply_and_user_options_win(small_dataset, mo
     monkeypatch.setitem(DATASET_SETTINGS, f"{composition.task}-other+expert", {"temperature": 5.0})
     train("recoil", small_dataset, **kwargs)
     train("recoil", small_dataset, layernorm=False, **kwargs)
-    assert [(cfg.temperature, cfg.layernorm) for cfg in seen] == [(10.0, True), (2.5, True), (20.0, True), (20.0, False)]
+    assert [(cfg.temperature, cfg.layernorm) for cfg in seen] == [(10.0, True), (2.5, True), (20.0, True),
+                                                                  (20.0, False)]
 
 
 def test_diagnostics_are_logged_and_drawn(small_dataset, tmp_path):
