@@ -61,6 +61,7 @@ def measure(name: str) -> dict:
         "ref_min_score": ds.ref_min_score, "ref_max_score": ds.ref_max_score,
         "d4rl_ref_scores": list(D4RL_REF_SCORES[comp.task]),
         "content_sha256": ds.metadata["content_sha256"], "zoo": ds.metadata["imitate_data"]["zoo"],
+        "software": ds.metadata["imitate_data"].get("software"),  # None: built before it was recorded
     }
 
 
@@ -90,7 +91,9 @@ def card(name: str) -> str:
             f"- ref_min_score {r['ref_min_score']:.1f}, ref_max_score {r['ref_max_score']:.1f}; expert trajectories' return "
             f"{r['return_expert_trajectories'][0]:.1f} ± {r['return_expert_trajectories'][1]:.1f}, "
             f"offline trajectories' {r['return_offline_trajectories'][0]:.1f} ± {r['return_offline_trajectories'][1]:.1f}.",
-            f"- Disk: {disk}.", f"- content_sha256 `{r['content_sha256'][:16]}...`.",
+            f"- Disk: {disk}.", f"- content_sha256 `{r['content_sha256'][:16]}...`; "
+            + ("recorded with " + ", ".join(f"{k} {v}" for k, v in r["software"].items()) if r.get("software")
+               else "its software stack was not recorded then") + ".",
         ]
     else:
         zoo = policies.zoo_manifest().get(comp.task, {})
@@ -150,7 +153,12 @@ and stored as Minari datasets. Protocol (reference-facts section 1): offline mix
 walker2d 100, 30 for `random+few-expert`), expert trajectories first as in SMODICE; expert split =
 the first 1000 expert transitions, also inside the mixture. Terminations and truncations are kept
 apart and no transition is dropped (every transition has its true next observation; a source's
-last episode is cut by the 1M budget and marked truncated).
+last episode is cut by the 1M budget and marked truncated). The Minari data keep Gymnasium's flags as
+recorded, so a step can be both terminated and truncated (an episode that terminates on its last
+allowed step: one in hopper-random+expert's offline split); the D4RL-layout outputs (`as_d4rl()`,
+`imitate-data export --format d4rl`, `to_d3rlpy()`) follow D4RL's convention instead, where
+`timeouts` is never true where `terminals` is (terminal wins). Observation and action spaces are
+declared float32, the stored dtype (datasets built before this keep MuJoCo's float64 declaration).
 
 Differences from the references: Gymnasium MuJoCo v5 instead of gym/mujoco-py v2 (physics and
 observations differ, so D4RL-normalised scores are for orientation only); our own SAC policies
@@ -158,6 +166,10 @@ instead of D4RL's; `ref_max_score` is the mean return of our expert with sampled
 recorded the data) over 100 seeded episodes, `ref_min_score` that of uniform random actions.
 
 Numbers are written by `python benchmarks/build_datasets.py NAME...` from results/datasets/*.json.
+A seed fixes a dataset's bytes for one software stack (MuJoCo above all, then gymnasium, numpy and
+torch, recorded in each dataset's provenance): another MuJoCo release changes the physics slightly
+and the same seeds roll out other episodes, with other checksums and reference scores (README,
+"Guarantees").
 
 ## Policy zoo
 

@@ -101,6 +101,25 @@ def package_version() -> str:
         return "0+unknown"
 
 
+# What a recording's bytes depend on besides the code, the zoo and the seed: the simulator and the
+# numerics of the policy. Another MuJoCo release changes the physics slightly, and chaotic tasks
+# (ant above all) then roll out other episodes from the same seeds.
+RECORDING_STACK = ("mujoco", "gymnasium", "numpy", "torch")
+
+
+def software_versions() -> dict[str, str | None]:
+    """The installed versions of ``RECORDING_STACK`` (None where one is missing)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions: dict[str, str | None] = {}
+    for name in RECORDING_STACK:
+        try:
+            versions[name] = version(name)
+        except PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
 def sizes_argument(sizes: DatasetSizes) -> str:
     """`` --sizes k=v,...`` for a non-canonical variant, else ''."""
     if sizes.is_canonical:

@@ -21,7 +21,7 @@ from imitate_data.errors import DatasetError
 from imitate_data.registry import (D4RL_REF_SCORES, MAX_EPISODE_STEPS, Composition, DatasetSizes, env_id,
                                    list_datasets, parse_name, source_id)
 from imitate_data.sources.base import (Inputs, Plan, checked_scores, package_version, random_policy_return,
-                                       sizes_argument, source_problem)
+                                       sizes_argument, software_versions, source_problem)
 
 FORMAT = 0
 LEVEL_ALGORITHMS = {
@@ -158,8 +158,8 @@ def _common_metadata(task: str, sizes: DatasetSizes, ref: tuple[float, float]) -
 
 
 def _provenance(task: str, sizes: DatasetSizes, **extra) -> dict:
-    return {"format": FORMAT, "package_version": package_version(), "task": task, "env_id": env_id(task),
-            "sizes": asdict(sizes), "zoo": _zoo_hashes(task), **extra}
+    return {"format": FORMAT, "package_version": package_version(), "software": software_versions(), "task": task,
+            "env_id": env_id(task), "sizes": asdict(sizes), "zoo": _zoo_hashes(task), **extra}
 
 
 def _record_source(task: str, level: str, sizes: DatasetSizes, zoo: dict[str, policies.Policy],

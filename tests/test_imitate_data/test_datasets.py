@@ -171,6 +171,9 @@ def test_metadata_reference_scores_and_provenance(small_dataset):
     assert (meta["d4rl_ref_min_score"], meta["d4rl_ref_max_score"]) == (-20.272305, 3234.3)
     zoo = json.loads(open(os.path.join(os.environ["IMITATE_DATA_ZOO"], "zoo.json")).read())
     assert meta["imitate_data"]["zoo"]["expert"] == zoo["hopper"]["expert"]["sha256"]
+    # the simulator stack it was recorded with (another MuJoCo rolls out other episodes)
+    from importlib.metadata import version
+    assert meta["imitate_data"]["software"] == {name: version(name) for name in ("mujoco", "gymnasium", "numpy", "torch")}
     assert len(meta["content_sha256"]) == 64
     ds = small_dataset
     np.testing.assert_allclose(ds.normalize_score([ds.ref_min_score, ds.ref_max_score]), [0.0, 100.0])
