@@ -92,13 +92,18 @@ class Source(Protocol):
         """How far scores measured in ``make_env()`` compare with the papers'."""
 
 
-def package_version() -> str:
+def installed_version(distribution: str) -> str | None:
+    """The installed version of ``distribution``, or None where it is not installed."""
     from importlib.metadata import PackageNotFoundError, version
 
     try:
-        return version("imitate-data")
+        return version(distribution)
     except PackageNotFoundError:
-        return "0+unknown"
+        return None
+
+
+def package_version() -> str:
+    return installed_version("imitate-data") or "0+unknown"
 
 
 # What a recording's bytes depend on besides the code, the zoo and the seed: the simulator and the
@@ -109,15 +114,7 @@ RECORDING_STACK = ("mujoco", "gymnasium", "numpy", "torch")
 
 def software_versions() -> dict[str, str | None]:
     """The installed versions of ``RECORDING_STACK`` (None where one is missing)."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    versions: dict[str, str | None] = {}
-    for name in RECORDING_STACK:
-        try:
-            versions[name] = version(name)
-        except PackageNotFoundError:
-            versions[name] = None
-    return versions
+    return {name: installed_version(name) for name in RECORDING_STACK}
 
 
 def sizes_argument(sizes: DatasetSizes) -> str:
