@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import imitate_data
 from agents.cli import options_of
 from agents import checkpoint as checkpoints
 from agents.loop import Learner, make_config, resolved_config, train
@@ -158,15 +159,6 @@ def _git_commit() -> tuple[str | None, bool | None]:
         return None, None
 
 
-def _package_version() -> str | None:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("imitate-data")
-    except PackageNotFoundError:
-        return None
-
-
 def _report_progress(run: Run, after_step: int, stop: threading.Event, every: float = 5.0) -> None:
     """Print a line per new evaluation in the run's log.csv (Ray forwards worker output to the
     driver, prefixed with the task's name and pid): progress that works on any node."""
@@ -271,7 +263,7 @@ def execute(run: Run) -> dict:
                                           dataset.metadata["d4rl_ref_max_score"]]},
             "wall_time_s": round(time.perf_counter() - start, 2),  # of the attempt that finished it
             "resumed_from_step": resumed_from,
-            "host": socket.gethostname(), "package_version": _package_version(),
+            "host": socket.gethostname(), "package_version": imitate_data.__version__,
             "torch_version": torch.__version__, "git_commit": commit, "git_dirty": dirty,
             "finished": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
 

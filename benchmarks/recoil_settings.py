@@ -109,22 +109,35 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
     return result
 
 
-def choose(dataset: str, steps: int, record_every: int, precision: str,
-           run: bool = True) -> tuple[dict | None, list[dict]]:
+@dataclasses.dataclass
+class Choice:
+    """A dataset's settings tried in the rule's order, and what the rule made of them."""
+    tried: list[dict]
+    chosen: dict | None = None  # the first that passed
+    exhausted: bool = False  # every setting in the rule's order failed: none passes
+
+    @property
+    def outcome(self) -> str:
+        if self.chosen:
+            return "passed"
+        return "no setting passed" if self.exhausted else "in progress"
+
+
+def choose(dataset: str, steps: int, record_every: int, precision: str, run: bool = True) -> Choice:
     """The dataset's settings in the rule's order up to the first that passes; ``run=False`` only
-    reads finished results (and stops at the first missing one)."""
+    reads finished results (and stops at the first missing or unfinished one)."""
     tried = []
     for layernorm in (False, True):
         for temperature in TEMPERATURES:
             if not run and not result_path(dataset, temperature, layernorm).exists():
-                return None, tried
+                return Choice(tried)
             result = run_setting(dataset, temperature, layernorm, steps, record_every, precision, run=run)
             tried.append(result)
             if result["passed"]:
-                return result, tried
+                return Choice(tried, chosen=result)
             if result["reason"] is None:  # not finished yet (read-only pass)
-                return None, tried
-    return None, tried
+                return Choice(tried)
+    return Choice(tried, exhausted=True)
 
 
 def plot(dataset: str, tried: list[dict]) -> None:
@@ -157,7 +170,7 @@ def _outcome(result: dict) -> str:
     return result["reason"].replace("|", "&#124;") if result["reason"] else "holding (unfinished)"
 
 
-def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], command: str) -> None:
+def write_table(choices: dict[str, Choice], command: str) -> None:
     lines = ["# recoil: settings by the divergence rule (critic-only runs)", "",
              f"Command: `{command}`", "",
              "Rule (`agents.recoil.critic_diverged`, checked at every record): max |Q| of the target twin stays "
@@ -167,8 +180,8 @@ def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], co
              "first, temperatures 2.5, 5, 10, 20); each stops at the first record that fails. No policy is "
              "trained and no return is evaluated.", "",
              "| dataset | setting | outcome | critic updates | final critic loss | max max-abs-Q |", "|---|---|---|---|---|---|"]
-    for dataset, results in tried.items():
-        for r in results:
+    for dataset, choice in choices.items():
+        for r in choice.tried:
             rec = r["records"]
             lines.append(f"| {dataset} | {setting_name(r['temperature'], r['layernorm'])} | "
                          f"{_outcome(r)} | {rec['step'][-1] if rec['step'] else 0} | "
@@ -176,14 +189,9 @@ def write_table(chosen: dict[str, dict | None], tried: dict[str, list[dict]], co
     lines += ["", "Chosen (by dataset; `agents.recoil.TASK_SETTINGS` holds each task's random+expert choice, "
               "`agents.recoil.DATASET_SETTINGS` the others):", "",
               "```python"]
-    # "no setting passed" only once every setting in the rule's order has failed; a dataset whose
-    # read-only pass stopped at a missing or unfinished result is still in progress
-    settings_in_order = 2 * len(TEMPERATURES)
-    lines += [f"{dataset!r}: {{'temperature': {r['temperature']}, 'layernorm': {r['layernorm']}}},"
-              if r else f"# {dataset}: " + ("no setting passed" if len(tried[dataset]) == settings_in_order
-                                            and all(t["reason"] for t in tried[dataset]) else "in progress")
-              for dataset, r in chosen.items()]
-    lines += ["```", ""] + [f"![{dataset}]({dataset}.png)" for dataset in tried]
+    lines += [f"{dataset!r}: {{'temperature': {c.chosen['temperature']}, 'layernorm': {c.chosen['layernorm']}}},"
+              if c.chosen else f"# {dataset}: {c.outcome}" for dataset, c in choices.items()]
+    lines += ["```", ""] + [f"![{dataset}]({dataset}.png)" for dataset in choices]
     (RESULTS / "table.md").write_text("\n".join(lines) + "\n")
 
 
@@ -199,18 +207,16 @@ def main() -> None:
     if not datasets:
         parser.error("name --tasks or --datasets")
     torch.set_num_threads(1)
-    chosen, tried = {}, {}
+    choices = {}
     for dataset in datasets:
-        chosen[dataset], tried[dataset] = choose(dataset, args.steps, args.record_every, args.precision)
-        plot(dataset, tried[dataset])
+        choices[dataset] = choose(dataset, args.steps, args.record_every, args.precision)
+        plot(dataset, choices[dataset].tried)
     # The table covers every dataset with results on disk, so runs of one dataset per core share it.
     for folder in sorted(p for p in RESULTS.iterdir() if p.is_dir()):
-        if folder.name not in tried:
-            chosen[folder.name], tried[folder.name] = choose(folder.name, args.steps, args.record_every,
-                                                             args.precision, run=False)
-    order = sorted(tried, key=lambda name: list_datasets().index(name))  # task by task, as Table 1
-    chosen, tried = {d: chosen[d] for d in order}, {d: tried[d] for d in order}
-    write_table(chosen, tried, "python benchmarks/recoil_settings.py --datasets " + " ".join(tried)
+        if folder.name not in choices:
+            choices[folder.name] = choose(folder.name, args.steps, args.record_every, args.precision, run=False)
+    order = sorted(choices, key=lambda name: list_datasets().index(name))  # task by task, as Table 1
+    write_table({d: choices[d] for d in order}, "python benchmarks/recoil_settings.py --datasets " + " ".join(order)
                 + f" --steps {args.steps} --record-every {args.record_every} --precision {args.precision}")
     print((RESULTS / "table.md").read_text())
 

@@ -19,12 +19,15 @@ from imitate_data.nn import (LOG_STD_MAX, LOG_STD_MIN, FP32Linear, TwinQ, gaussi
                              tanh_log_det)
 from imitate_data.registry import Composition, DatasetSizes, list_datasets
 from imitate_data.registry import parse_name as parse_dataset_name
+from imitate_data.sources.base import package_version
 from imitate_data.sources.minari import robotics_datasets
 from imitate_data.transitions import BATCH_KEYS, TorchTransitions, Transitions
 from imitate_data.wrappers import AbsorbingState, NormalizedScore, StandardizeObservation, add_absorbing_state
 
+__version__ = package_version()  # what builds and sweep results record as package_version
+
 __all__ = [
-    "BATCH_KEYS", "AbsorbingState", "Composition", "DatasetError", "DatasetSizes", "EnvironmentUnavailable",
+    "__version__", "BATCH_KEYS", "AbsorbingState", "Composition", "DatasetError", "DatasetSizes", "EnvironmentUnavailable",
     "ImitationDataset", "NormalizedScore", "StandardizeObservation", "TorchTransitions", "Transitions",
     "add_absorbing_state", "build_dataset", "list_datasets", "load_dataset", "parse_dataset_name", "robotics_datasets",
     # shared with agents (see above)

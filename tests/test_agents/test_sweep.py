@@ -14,6 +14,7 @@ import time
 import pytest
 import torch
 
+import imitate_data
 from agents import ALGORITHMS
 from agents.loop import EVAL_SEED_BASE
 from agents.checkpoint import CheckpointError
@@ -78,7 +79,8 @@ def test_the_sweep_writes_one_result_per_run_and_skips_them_next_time(whole):
         assert [row["step"] for row in result["evaluations"]] == list(range(100, STEPS + 1, 100))
         assert result["config"] == dataclasses.asdict(ALGORITHMS[run.algorithm].Config(lr=1e-3, standardize=True))
         assert result["final_evaluation"]["episodes"] == 3 and len(result["final_evaluation"]["returns"]) == 3
-        assert result["precision"] == "fp32" and result["steps"] == STEPS and result["package_version"]
+        assert result["precision"] == "fp32" and result["steps"] == STEPS
+        assert result["package_version"] == imitate_data.__version__
         assert "git_commit" in result and result["resumed_from_step"] == 0
     mtimes = [run.result_path.stat().st_mtime_ns for run in runs]
     start = time.perf_counter()

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from helpers import SMALL
+import imitate_data
 from imitate_data import DatasetError, DatasetSizes, list_datasets, load_dataset
 from imitate_data import storage
 from imitate_data.sources import zoo
@@ -174,6 +175,7 @@ def test_metadata_reference_scores_and_provenance(small_dataset):
     # the simulator stack it was recorded with (another MuJoCo rolls out other episodes)
     from importlib.metadata import version
     assert meta["imitate_data"]["software"] == {name: version(name) for name in ("mujoco", "gymnasium", "numpy", "torch")}
+    assert meta["imitate_data"]["package_version"] == imitate_data.__version__ == version("imitate-data")
     assert len(meta["content_sha256"]) == 64
     ds = small_dataset
     np.testing.assert_allclose(ds.normalize_score([ds.ref_min_score, ds.ref_max_score]), [0.0, 100.0])
