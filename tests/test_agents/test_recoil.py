@@ -2,7 +2,9 @@
 divergence rule of the per-task settings, and the diagnostics it logs."""
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -10,7 +12,10 @@ import torch
 from agents import train
 from agents.discriminator import Discriminator, DiscriminatorOptions
 from agents.networks import TwinQ, ValueNet
-from agents.recoil import DATASET_SETTINGS, TASK_SETTINGS, ReCOIL, critic_diverged
+from agents.recoil import (DATASET_SETTINGS, TASK_SETTINGS, TEMPERATURES, ReCOIL, critic_diverged,
+                           critic_warmup)
+
+SETTINGS_RESULTS = Path(__file__).resolve().parents[2] / "results" / "recoil_settings"
 
 
 def _shift_output_bias(module: torch.nn.Module, value: float) -> None:
@@ -78,6 +83,42 @@ def test_divergence_rule():
     assert "max |Q|" in critic_diverged(steps, [math.inf, 180, 190, 190], [50, 40, 45, 60])
     assert "grew" in critic_diverged(steps, [150, 180, 199, 210], [50, 40, 45, 450])  # 10x over 20k..40k
     assert critic_diverged(steps, [150, 180, 199, 210], [5000, 400, 45, 60]) is None  # falling is fine
+
+
+def _rule_choice(folder: Path) -> tuple[str, dict | None]:
+    """The divergence rule applied again, in its order, to one dataset's committed critic-only
+    results: ("passed", setting), ("none passed", None) or ("in progress", None)."""
+    defaults = ReCOIL.Config()
+    for layernorm in (False, True):
+        for temperature in TEMPERATURES:
+            path = folder / f"temp{temperature:g}-ln{int(layernorm)}.json"
+            if not path.exists():
+                return "in progress", None
+            result = json.loads(path.read_text())
+            rec = result["records"]
+            if critic_diverged(rec["step"], rec["q_max_abs"], rec["critic_loss"], defaults.expert_q,
+                               critic_warmup(defaults.gamma, defaults.tau)) is None:
+                if rec["step"] and rec["step"][-1] >= result["steps"]:
+                    return "passed", {"temperature": temperature, "layernorm": layernorm}
+                return "in progress", None
+    return "none passed", None
+
+
+def test_the_settings_in_code_are_the_rules_choices_in_the_committed_results():
+    """TASK_SETTINGS and DATASET_SETTINGS hold what benchmarks/recoil_settings.py chose (never a
+    hand-picked setting), and every DATASET_SETTINGS entry has its committed critic-only runs."""
+    folders = {p.name: p for p in SETTINGS_RESULTS.iterdir() if p.is_dir()}
+    assert set(DATASET_SETTINGS) <= set(folders)
+    assert {f"{task}-random+expert" for task in TASK_SETTINGS} <= set(folders)
+    for dataset, folder in folders.items():
+        outcome, setting = _rule_choice(folder)
+        task, rest = dataset.split("-", 1)
+        if rest == "random+expert":
+            assert outcome == "passed" and TASK_SETTINGS[task] == setting, dataset
+        elif outcome == "passed":
+            assert DATASET_SETTINGS.get(dataset) == setting, dataset
+        else:  # still being tried, or nothing passed: the task's setting stands
+            assert dataset not in DATASET_SETTINGS, (dataset, outcome)
 
 
 def test_task_then_dataset_settings_apply_and_user_options_win(small_dataset, monkeypatch):
