@@ -59,6 +59,7 @@ TASK_SETTINGS: dict[str, dict] = {
 # (``agents.table.critic_divergence``): its choice there replaces the task's. The Table 1 runs
 # made under the task's setting are kept in results/superseded/.
 DATASET_SETTINGS: dict[str, dict] = {
+    "halfcheetah-random+few-expert": {"temperature": 10.0, "layernorm": True},
     "walker2d-medium+expert": {"temperature": 5.0, "layernorm": False},
 }
 
