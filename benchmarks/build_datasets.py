@@ -39,9 +39,9 @@ def episode_returns(transitions) -> np.ndarray:
 
 
 def measure(name: str) -> dict:
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     build_dataset(name)
-    build_s = time.perf_counter() - start
+    build_s, build_cpu_s = time.perf_counter() - start, time.process_time() - cpu_start
     ds = load_dataset(name, build=False)
     comp = ds.composition
     sizes = DatasetSizes()
@@ -49,7 +49,9 @@ def measure(name: str) -> dict:
     offline_returns = episode_returns(ds.offline)
     expert_mask = np.asarray(ds.offline.is_expert)[np.asarray(ds.offline.episode_starts)]
     return {
-        "name": name, "build_seconds": round(build_s, 1), "minari_ids": ids,
+        "name": name, "build_seconds": round(build_s, 1),
+        # CPU time does not grow with the load of other jobs on the machine, wall time does
+        "build_cpu_seconds": round(build_cpu_s, 1), "minari_ids": ids,
         "disk_mb": {key: round(disk_mb(sid), 1) for key, sid in ids.items()},
         "offline_transitions": len(ds.offline), "offline_episodes": ds.offline.num_episodes,
         "expert_transitions_in_offline": int(np.count_nonzero(ds.offline.is_expert)),
@@ -84,7 +86,8 @@ def card(name: str) -> str:
         r = json.loads(result_file.read_text())
         disk = ", ".join(f"{k} {v} MB" for k, v in r["disk_mb"].items())
         lines += [
-            f"- Measured (`python benchmarks/build_datasets.py {name}`): build {r['build_seconds']} s; "
+            f"- Measured (`python benchmarks/build_datasets.py {name}`): build {r['build_seconds']} s"
+            + (f" ({r['build_cpu_seconds']} s of CPU)" if "build_cpu_seconds" in r else "") + "; "
             f"{r['offline_transitions']} offline transitions in {r['offline_episodes']} episodes "
             f"({r['expert_transitions_in_offline']} expert transitions in {r['expert_trajectories_in_offline']} trajectories), "
             f"{r['terminals']} terminations, {r['timeouts']} truncations.",
@@ -169,7 +172,9 @@ Numbers are written by `python benchmarks/build_datasets.py NAME...` from result
 A seed fixes a dataset's bytes for one software stack (MuJoCo above all, then gymnasium, numpy and
 torch, recorded in each dataset's provenance): another MuJoCo release changes the physics slightly
 and the same seeds roll out other episodes, with other checksums and reference scores (README,
-"Guarantees").
+"Guarantees"). A build's time is its wall clock, then the CPU time of the build process, which
+other jobs on the machine do not inflate; a name whose sources an earlier name built counts only
+its own composition.
 
 ## Policy zoo
 
