@@ -14,6 +14,7 @@ from agents.discriminator import Discriminator, DiscriminatorOptions
 from agents.networks import TwinQ, ValueNet
 from agents.recoil import (DATASET_SETTINGS, TASK_SETTINGS, TEMPERATURES, ReCOIL, critic_diverged,
                            critic_warmup)
+from imitate_data import parse_dataset_name
 
 SETTINGS_RESULTS = Path(__file__).resolve().parents[2] / "results" / "recoil_settings"
 
@@ -112,9 +113,9 @@ def test_the_settings_in_code_are_the_rules_choices_in_the_committed_results():
     assert {f"{task}-random+expert" for task in TASK_SETTINGS} <= set(folders)
     for dataset, folder in folders.items():
         outcome, setting = _rule_choice(folder)
-        task, rest = dataset.split("-", 1)
-        if rest == "random+expert":
-            assert outcome == "passed" and TASK_SETTINGS[task] == setting, dataset
+        composition = parse_dataset_name(dataset)
+        if (composition.offline_level, composition.expert_level) == ("random", "expert"):
+            assert outcome == "passed" and TASK_SETTINGS[composition.task] == setting, dataset
         elif outcome == "passed":
             assert DATASET_SETTINGS.get(dataset) == setting, dataset
         else:  # still being tried, or nothing passed: the task's setting stands
