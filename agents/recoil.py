@@ -64,6 +64,9 @@ DATASET_SETTINGS: dict[str, dict] = {
 }
 
 TEMPERATURES = (2.5, 5.0, 10.0, 20.0)  # the released README's ladder: raise until Q stops diverging
+# The order the settings rule tries (temperature, layernorm) in: LayerNorm only where no temperature
+# holds without it (benchmarks/recoil_settings.py, and the test that the settings here are its choices)
+RULE_ORDER = tuple((temperature, layernorm) for layernorm in (False, True) for temperature in TEMPERATURES)
 
 
 def critic_warmup(gamma: float, tau: float) -> int:

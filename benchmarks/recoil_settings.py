@@ -31,7 +31,7 @@ import torch
 from tqdm import tqdm
 
 from agents.loop import Learner
-from agents.recoil import TEMPERATURES, ReCOIL, critic_diverged, critic_warmup
+from agents.recoil import RULE_ORDER, ReCOIL, critic_diverged, critic_warmup
 from agents.sweep import write_json
 from imitate_data import atomic_torch_save, list_datasets, load_dataset
 
@@ -127,16 +127,15 @@ def choose(dataset: str, steps: int, record_every: int, precision: str, run: boo
     """The dataset's settings in the rule's order up to the first that passes; ``run=False`` only
     reads finished results (and stops at the first missing or unfinished one)."""
     tried = []
-    for layernorm in (False, True):
-        for temperature in TEMPERATURES:
-            if not run and not result_path(dataset, temperature, layernorm).exists():
-                return Choice(tried)
-            result = run_setting(dataset, temperature, layernorm, steps, record_every, precision, run=run)
-            tried.append(result)
-            if result["passed"]:
-                return Choice(tried, chosen=result)
-            if result["reason"] is None:  # not finished yet (read-only pass)
-                return Choice(tried)
+    for temperature, layernorm in RULE_ORDER:
+        if not run and not result_path(dataset, temperature, layernorm).exists():
+            return Choice(tried)
+        result = run_setting(dataset, temperature, layernorm, steps, record_every, precision, run=run)
+        tried.append(result)
+        if result["passed"]:
+            return Choice(tried, chosen=result)
+        if result["reason"] is None:  # not finished yet (read-only pass)
+            return Choice(tried)
     return Choice(tried, exhausted=True)
 
 

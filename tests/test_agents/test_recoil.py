@@ -12,7 +12,7 @@ import torch
 from agents import train
 from agents.discriminator import Discriminator, DiscriminatorOptions
 from agents.networks import TwinQ, ValueNet
-from agents.recoil import (DATASET_SETTINGS, TASK_SETTINGS, TEMPERATURES, ReCOIL, critic_diverged,
+from agents.recoil import (DATASET_SETTINGS, RULE_ORDER, TASK_SETTINGS, ReCOIL, critic_diverged,
                            critic_warmup)
 from imitate_data import parse_dataset_name
 
@@ -90,18 +90,17 @@ def _rule_choice(folder: Path) -> tuple[str, dict | None]:
     """The divergence rule applied again, in its order, to one dataset's committed critic-only
     results: ("passed", setting), ("none passed", None) or ("in progress", None)."""
     defaults = ReCOIL.Config()
-    for layernorm in (False, True):
-        for temperature in TEMPERATURES:
-            path = folder / f"temp{temperature:g}-ln{int(layernorm)}.json"
-            if not path.exists():
-                return "in progress", None
-            result = json.loads(path.read_text())
-            rec = result["records"]
-            if critic_diverged(rec["step"], rec["q_max_abs"], rec["critic_loss"], defaults.expert_q,
-                               critic_warmup(defaults.gamma, defaults.tau)) is None:
-                if rec["step"] and rec["step"][-1] >= result["steps"]:
-                    return "passed", {"temperature": temperature, "layernorm": layernorm}
-                return "in progress", None
+    for temperature, layernorm in RULE_ORDER:
+        path = folder / f"temp{temperature:g}-ln{int(layernorm)}.json"
+        if not path.exists():
+            return "in progress", None
+        result = json.loads(path.read_text())
+        rec = result["records"]
+        if critic_diverged(rec["step"], rec["q_max_abs"], rec["critic_loss"], defaults.expert_q,
+                           critic_warmup(defaults.gamma, defaults.tau)) is None:
+            if rec["step"] and rec["step"][-1] >= result["steps"]:
+                return "passed", {"temperature": temperature, "layernorm": layernorm}
+            return "in progress", None
     return "none passed", None
 
 
