@@ -113,6 +113,16 @@ def critic_diverged(steps: list[int], q_max_abs: list[float], critic_loss: list[
     return None
 
 
+def judge_critic_run(result: dict, steps: int | None = None) -> tuple[str | None, bool]:
+    """A stored critic-only run (a JSON of benchmarks/recoil_settings.py) judged by the rule as it
+    is now, under the dataclass defaults the rule compares settings at: (why it diverged, or None
+    while it holds; whether it has run ``steps`` updates, by default the steps it was asked for)."""
+    records, defaults = result["records"], ReCOILConfig()
+    reason = critic_diverged(records["step"], records["q_max_abs"], records["critic_loss"], defaults.expert_q,
+                             critic_warmup(defaults.gamma, defaults.tau))
+    return reason, bool(records["step"]) and records["step"][-1] >= (result["steps"] if steps is None else steps)
+
+
 @dataclass
 class ReCOILConfig:
     temperature: float = 5.0  # the V loss temperature ("loss_temp"; 5.0 for hopper-random); per task: TASK_SETTINGS

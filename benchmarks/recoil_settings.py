@@ -31,7 +31,7 @@ import torch
 from tqdm import tqdm
 
 from agents.loop import Learner
-from agents.recoil import RULE_ORDER, ReCOIL, critic_diverged, critic_warmup
+from agents.recoil import RULE_ORDER, ReCOIL, critic_diverged, critic_warmup, judge_critic_run
 from agents.sweep import write_json
 from imitate_data import atomic_torch_save, list_datasets, load_dataset
 
@@ -58,10 +58,7 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
         # A result is judged again by the rule as it is now: one that no longer fails and has
         # updates left continues from its checkpoint (or starts over without one).
         result = json.loads(path.read_text())
-        rec, defaults = result["records"], ReCOIL.Config()
-        reason = critic_diverged(rec["step"], rec["q_max_abs"], rec["critic_loss"], defaults.expert_q,
-                                 critic_warmup(defaults.gamma, defaults.tau))
-        finished = bool(rec["step"]) and rec["step"][-1] >= steps
+        reason, finished = judge_critic_run(result, steps)
         if reason is not None or finished or not run:
             return {**result, "passed": reason is None and finished, "reason": reason}
     dataset = load_dataset(dataset_name)

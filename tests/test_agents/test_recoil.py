@@ -13,7 +13,7 @@ from agents import train
 from agents.discriminator import Discriminator, DiscriminatorOptions
 from agents.networks import TwinQ, ValueNet
 from agents.recoil import (DATASET_SETTINGS, RULE_ORDER, TASK_SETTINGS, ReCOIL, critic_diverged,
-                           critic_warmup)
+                           judge_critic_run)
 from imitate_data import parse_dataset_name
 
 SETTINGS_RESULTS = Path(__file__).resolve().parents[2] / "results" / "recoil_settings"
@@ -89,18 +89,13 @@ def test_divergence_rule():
 def _rule_choice(folder: Path) -> tuple[str, dict | None]:
     """The divergence rule applied again, in its order, to one dataset's committed critic-only
     results: ("passed", setting), ("none passed", None) or ("in progress", None)."""
-    defaults = ReCOIL.Config()
     for temperature, layernorm in RULE_ORDER:
         path = folder / f"temp{temperature:g}-ln{int(layernorm)}.json"
         if not path.exists():
             return "in progress", None
-        result = json.loads(path.read_text())
-        rec = result["records"]
-        if critic_diverged(rec["step"], rec["q_max_abs"], rec["critic_loss"], defaults.expert_q,
-                           critic_warmup(defaults.gamma, defaults.tau)) is None:
-            if rec["step"] and rec["step"][-1] >= result["steps"]:
-                return "passed", {"temperature": temperature, "layernorm": layernorm}
-            return "in progress", None
+        reason, finished = judge_critic_run(json.loads(path.read_text()))
+        if reason is None:
+            return ("passed", {"temperature": temperature, "layernorm": layernorm}) if finished else ("in progress", None)
     return "none passed", None
 
 
