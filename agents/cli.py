@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from agents import ALGORITHMS, train
+from agents.loop import PRECISIONS, resolve_precision
 from imitate_data import DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset
 
 
@@ -38,8 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true", help="continue the run in --out (same dataset and options)")
     parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
-                        help="bf16 autocast of the updates (fast with AMX; see benchmarks/bench_agents.py)")
+    parser.add_argument("--precision", default="fp32", choices=list(PRECISIONS),
+                        help="bf16 autocast of the updates (fast with AMX; see benchmarks/bench_agents.py); "
+                             "auto: bf16 where the CPU has native bf16 matmuls, else fp32")
     parser.add_argument("--compile", action="store_true",
                         help="torch.compile the algorithm's losses (recoil, bc, bc-all, iqlearn, smodice; see benchmarks/bench_agents.py)")
     parser.add_argument("--log", default="csv", choices=["csv", "tensorboard"],
@@ -52,6 +54,10 @@ def main(argv: list[str] | None = None) -> int:
     if not 1 <= args.threads <= 1024:
         parser.error(f"--threads must be in [1, 1024], got {args.threads}")
     torch.set_num_threads(args.threads)
+    if args.precision == "auto":
+        args.precision = resolve_precision("auto")
+        print(f"imitate-train: precision auto -> {args.precision} (native bf16 matmuls on this CPU: "
+              f"{'yes' if args.precision == 'bf16' else 'no'})")
     try:
         dataset = load_dataset(args.dataset, sizes=DatasetSizes.parse(args.sizes))
         out = args.out or Path("runs") / "agents" / f"{args.algorithm}-{dataset.name}-seed{args.seed}"

@@ -14,6 +14,7 @@ import csv
 import dataclasses
 import difflib
 import shutil
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -30,6 +31,35 @@ from agents.registry import ALGORITHMS
 from imitate_data import Composition, ImitationDataset, atomic_file, atomic_torch_save, episode_returns
 
 EVAL_SEED_BASE = 10_000
+
+
+PRECISIONS = ("fp32", "bf16", "auto")
+
+
+def native_bf16(device: str = "cpu") -> bool:
+    """Whether ``device`` runs bf16 matmuls in hardware kernels: on a CPU, oneDNN's bf16 path
+    (AVX-512 or AMX). Without it, bf16 autocast falls back to reference kernels: a compiled
+    ``recoil`` update took 1.54 s against 83 ms in fp32 on an AVX2-only AMD EPYC (about 18x;
+    ``benchmarks/bench_precision.py``)."""
+    kind = device.split(":")[0]
+    if kind == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return kind == "cpu" and torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
+def resolve_precision(precision: str, device: str = "cpu") -> str:
+    """``precision`` itself, or for ``"auto"`` bf16 where ``device`` has native bf16, else fp32.
+    An explicit ``"bf16"`` on a device without it is honoured, with a warning of its cost."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {precision!r}")
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    if precision == "bf16" and not native_bf16(device):
+        warnings.warn(f"precision='bf16' on {device} without native bf16 matmuls (no AVX-512/AMX: CPU "
+                      f"capability {torch.backends.cpu.get_cpu_capability()}): updates run about 18x slower "
+                      "than fp32 here. Use precision='fp32' or 'auto' (imitate-train --precision auto).",
+                      RuntimeWarning, stacklevel=3)
+    return precision
 
 
 def update_precision(device: str, precision: str) -> contextlib.AbstractContextManager:
@@ -223,7 +253,9 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
     (one row per evaluation: step, return mean/std, normalized scores, last losses).
 
     ``precision="bf16"`` runs the updates' matmuls under bf16 autocast (AMX on recent x86
-    CPUs; see benchmarks/bench_agents.py); network outputs and losses stay float32. ``compile=True``
+    CPUs; see benchmarks/bench_agents.py); network outputs and losses stay float32. On a CPU
+    without native bf16 that is far slower than fp32: ``"auto"`` takes bf16 only where
+    ``native_bf16(device)``, and the checkpoint records the precision it took. ``compile=True``
     runs the algorithm's ``compiled`` loss methods through torch.compile and its ``fused`` ones
     with their gradient as one graph (a few seconds of compilation first; the results match
     eager ones up to float rounding, so a run resumes only with the setting it started with).
@@ -236,8 +268,7 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
     ``<out_dir>/tensorboard/`` (extra ``tensorboard``); ``log.csv`` and ``curve.png`` are written
     either way."""
     algorithm_class(name)
-    if precision not in ("fp32", "bf16"):
-        raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+    precision = resolve_precision(precision, device)
     check_run_arguments(steps=steps, seed=seed, eval_every=eval_every, eval_episodes=eval_episodes)
     if log not in LOGS:
         raise ValueError(f"log must be one of {', '.join(map(repr, LOGS))}, got {log!r}")
