@@ -55,8 +55,11 @@ task's setting and the rule chose again on that dataset; those first runs are in
 results/superseded/), `smodice`, `oril`, `rce` with the released hyperparameters; reference rows
 `bc` (expert split) and `ivlearn`. 100k gradient steps per run (the released code runs 1M),
 learning-rate schedules spanning the run, an evaluation every 10k steps over 10 episodes and a
-final evaluation over 50 seeded episodes; seeds 0, 1, 2 per cell; bf16 autocast with float32
-value heads (issue 18: scores unchanged against fp32 on hopper). A cell whose mean curve is
+final evaluation over 50 seeded episodes; seeds 0, 1, 2 per cell. Precision, one per method over
+all its cells: `recoil` in bf16 autocast with float32 value heads (issue 18: scores unchanged
+against fp32 on hopper), on cores with AMX; the others in fp32, since some machines of the
+campaign have AVX2 only, where bf16 updates run 14-19x slower than fp32
+(benchmarks/bench_precision.py). A cell whose mean curve is
 still rising at the last step (last evaluation above the one before by more than the seeds' std
 at the last evaluation) is run to 300k steps for that method and reported at both lengths
 (`extensions` below). Data: this package's Gymnasium v5 datasets from its SAC policy zoo, not
