@@ -140,7 +140,8 @@ def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datase
     for result in sorted(results, key=lambda r: r["seed"]):
         cells.setdefault((label(result), result.get("dataset_key", result["dataset"])), []).append(result)
     # A column is a label ("recoil (bf16, compiled)"); the paper's number goes with its algorithm,
-    # and a paper algorithm gets a column of its own only while no result of it exists.
+    # and a paper algorithm gets a column of its own only while no result of it exists. Columns
+    # follow the paper's order (RCE, ORIL, SMODICE, ReCOIL), other algorithms after them.
     paper_algorithms = list(dict.fromkeys(a for a, _ in paper_by_algorithm))
     algorithm_of = {a: a for a in paper_algorithms} | {label(r): r["algorithm"] for r in results}
     paper = {(column, dataset): paper_by_algorithm[(algorithm, dataset)]
@@ -148,8 +149,9 @@ def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datase
              if (algorithm, dataset) in paper_by_algorithm}
     found = sorted({a for a, _ in cells})
     with_results = {algorithm_of[f] for f in found}
-    columns = algorithms or ([a for a in paper_algorithms if a not in with_results]
-                             + sorted(found, key=lambda f: (algorithm_of[f] not in paper_algorithms, f)))
+    paper_order = {a: i for i, a in enumerate(paper_algorithms)}
+    columns = algorithms or sorted([a for a in paper_algorithms if a not in with_results] + found,
+                                   key=lambda c: (paper_order.get(algorithm_of[c], len(paper_order)), c))
     rows = datasets or list_datasets() + sorted({d for _, d in cells} - set(list_datasets()))
     return cells, columns, rows, paper
 

@@ -101,3 +101,13 @@ def test_a_run_whose_logged_critic_fails_the_settings_rule_is_listed():
     assert "- hopper-random+expert, recoil (bf16, compiled), seed 0: max |Q| = 2370.0 > 2000 at step 60000" in section
     assert "seed 1" not in section
     assert "- none" in markdown([held], 100_000, datasets=["hopper-random+expert"]).split("## Critics that diverged")[1]
+
+
+def test_columns_follow_the_papers_order_whatever_the_labels():
+    """RCE, ORIL, SMODICE, ReCOIL as in the paper's Table 1, a method with results in its label's
+    column (an fp32 label sorts after "recoil (bf16, ...)" by name) and others after them."""
+    runs = [result(0, [10, 20], algorithm="recoil"), result(0, [10, 20], algorithm="bc"),
+            dict(result(0, [10, 20], algorithm="smodice"), precision="fp32")]
+    md = markdown(runs, 20_000, datasets=["hopper-random+expert"])
+    header = md.split("## Final score")[1].split("\n")[2]
+    assert header == "| dataset | rce | oril | smodice (compiled) | recoil (bf16, compiled) | bc (bf16, compiled) |"
