@@ -39,8 +39,8 @@ PRECISIONS = ("fp32", "bf16", "auto")
 def native_bf16(device: str = "cpu") -> bool:
     """Whether ``device`` runs bf16 matmuls in hardware kernels: on a CPU, oneDNN's bf16 path
     (AVX-512 or AMX). Without it, bf16 autocast falls back to reference kernels: a compiled
-    ``recoil`` update took 1.54 s against 83 ms in fp32 on an AVX2-only AMD EPYC (about 18x;
-    ``benchmarks/bench_precision.py``)."""
+    ``recoil`` update took 1.56 s against 81 ms in fp32 on an AVX2-only AMD EPYC (19x; ``bc``'s
+    14x; ``benchmarks/bench_precision.py``)."""
     kind = device.split(":")[0]
     if kind == "cuda":
         return torch.cuda.is_bf16_supported()
@@ -56,8 +56,8 @@ def resolve_precision(precision: str, device: str = "cpu") -> str:
         return "bf16" if native_bf16(device) else "fp32"
     if precision == "bf16" and not native_bf16(device):
         warnings.warn(f"precision='bf16' on {device} without native bf16 matmuls (no AVX-512/AMX: CPU "
-                      f"capability {torch.backends.cpu.get_cpu_capability()}): updates run about 18x slower "
-                      "than fp32 here. Use precision='fp32' or 'auto' (imitate-train --precision auto).",
+                      f"capability {torch.backends.cpu.get_cpu_capability()}): updates run 14-19x slower "
+                      "than fp32 there. Use precision='fp32' or 'auto' (imitate-train --precision auto).",
                       RuntimeWarning, stacklevel=3)
     return precision
 

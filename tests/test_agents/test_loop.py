@@ -132,7 +132,7 @@ def test_a_learner_of_an_unknown_algorithm_names_the_close_ones(small_dataset):
 
 @pytest.mark.parametrize("native", [True, False])
 def test_auto_precision_takes_bf16_only_where_the_cpu_has_native_bf16(small_dataset, tmp_path, monkeypatch, native):
-    """Without native bf16 (AVX2-only CPUs) autocast runs reference kernels about 18x slower than
+    """Without native bf16 (AVX2-only CPUs) autocast runs reference kernels 14-19x slower than
     fp32 (benchmarks/bench_precision.py): "auto" then trains in fp32 and says so in the
     checkpoint; an explicit "bf16" is honoured with a warning that names the fix."""
     import warnings
