@@ -1,0 +1,160 @@
+"""Where a weighted-BC run's weights fall: on the mixture's expert or non-expert transitions.
+
+ReCOIL's and SMODICE's policies are weighted BC on the mixture, so they can imitate the expert
+only as far as the weights single out the expert's transitions inside it:
+
+- recoil: the AWR weights ``w = min(exp(3 (min Q' - V)), 100)`` (``ReCOIL.advantage_weights``);
+- smodice: the importance weights ``w = exp(e)``, ``e = r + gamma V(s') - V(s)`` with the frozen
+  discriminator's reward ``r`` (``SMODICE.importance_weights``), uncapped; that reward is split
+  by provenance too, since it is what tells the two kinds of state apart.
+
+This reads a run's checkpoint (a finished or running sweep run), recomputes the weights on every
+mixture transition as the run sees it (its precision, standardisation and absorbing state) and
+splits them by provenance (``is_expert``, read here for analysis only, never by a method): mean
+and median weight, the fraction at the cap (recoil), and the expert transitions' share of the
+total weight against their share of the data; then the median and fraction capped by the
+transitions' step within their episode (the first 50 steps are where random and expert states
+overlap: a random hopper episode lasts about 22 steps). It draws the two groups' histograms of
+``log w``.
+
+    python benchmarks/policy_weights.py --run runs/sweep/recoil/halfcheetah-random+expert/seed0-100000-bf16-compiled
+
+Writes ``<out>/<dataset>-<run>.{json,png}`` (default ``results/<algorithm>_weights``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from agents import checkpoint as checkpoints
+from agents.loop import Learner
+from imitate_data import atomic_file, load_dataset
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+EPISODE_STEP_BANDS = ((0, 50), (50, 200), (200, 1000))  # the start, where random and expert states overlap
+CHUNK_KEYS = ("observations", "actions", "next_observations", "terminals")
+
+
+def recoil_weights(learner: Learner, chunk: dict) -> dict[str, torch.Tensor]:
+    obs = chunk["observations"]
+    _, weights = learner.algorithm.advantage_weights(obs, learner.algorithm.target_q(obs, chunk["actions"]), len(obs))
+    return {"weight": weights}
+
+
+def smodice_weights(learner: Learner, chunk: dict) -> dict[str, torch.Tensor]:
+    return {"weight": learner.algorithm.importance_weights(chunk),
+            "reward": learner.algorithm.discriminator.reward(chunk)}
+
+
+WEIGHTS = {"recoil": recoil_weights, "smodice": smodice_weights}
+
+
+@torch.no_grad()
+def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """The run's spec, the weights (and for smodice the reward) on every mixture transition, the
+    transitions' provenance and their step within their episode."""
+    spec = json.loads((run / "run.json").read_text())
+    if spec["algorithm"] not in WEIGHTS:
+        raise SystemExit(f"{run} is a {spec['algorithm']} run; this reads the weights of {', '.join(WEIGHTS)}")
+    dataset = load_dataset(spec["dataset"])
+    state = checkpoints.load(run / "checkpoint.pt")
+    checkpoints.check_dataset(run / "checkpoint.pt", state, dataset)
+    learner = Learner.build(spec["algorithm"], dataset, steps=spec["steps"], precision=state["precision"], **state["config"])
+    learner.algorithm.load_state_dict(state["algorithm"])
+    # The mixture's own transitions lead the prepared split; the absorbing loops come after them.
+    n = len(dataset.offline.rewards)
+    offline = learner.data.offline
+    columns: dict[str, list[np.ndarray]] = {}
+    with learner.autocast:
+        for start in tqdm(range(0, n, chunk), desc=f"weights at step {state['step']}"):
+            rows = {key: getattr(offline, key)[start:min(start + chunk, n)] for key in CHUNK_KEYS}
+            for key, value in WEIGHTS[spec["algorithm"]](learner, rows).items():
+                columns.setdefault(key, []).append(value.float().numpy())
+    cap = getattr(learner.config, "awr_max_weight", None)
+    steps = episode_steps(np.asarray(dataset.offline.episode_starts), n)
+    return (spec | {"checkpoint_step": state["step"], "cap": cap}, {k: np.concatenate(v) for k, v in columns.items()},
+            np.asarray(dataset.offline.is_expert), steps)
+
+
+def _groups(weights: np.ndarray, is_expert: np.ndarray, cap: float | None) -> dict:
+    groups = {"expert": weights[is_expert], "non_expert": weights[~is_expert]}
+    out = {"transitions": {k: int(len(v)) for k, v in groups.items()},
+           "median_weight": {k: float(np.median(v)) if len(v) else None for k, v in groups.items()}}
+    if cap is not None:
+        out["fraction_capped"] = {k: float((v >= cap).mean()) if len(v) else None for k, v in groups.items()}
+    return out
+
+
+def summary(weights: np.ndarray, is_expert: np.ndarray, episode_step: np.ndarray, cap: float | None) -> dict:
+    """By provenance: over the whole mixture, then by the transitions' step within their episode."""
+    bands = {f"{lo}-{hi}": _groups(weights[m], is_expert[m], cap) for lo, hi in EPISODE_STEP_BANDS
+             if (m := (episode_step >= lo) & (episode_step < hi)).any()}
+    return {"expert_share_of_data": float(is_expert.mean()),
+            "expert_share_of_weight": float(weights[is_expert].sum() / weights.sum()),
+            "mean_weight": {"expert": float(weights[is_expert].mean()), "non_expert": float(weights[~is_expert].mean())},
+            **_groups(weights, is_expert, cap), "by_episode_step": bands}
+
+
+def reward_summary(reward: np.ndarray, is_expert: np.ndarray) -> dict:
+    """The discriminator's reward (its logit, about log d^E/d^O) by provenance."""
+    return {group: {"mean": float(r.mean()), "median": float(np.median(r)), "fraction_positive": float((r > 0).mean())}
+            for group, r in (("expert", reward[is_expert]), ("non_expert", reward[~is_expert]))}
+
+
+def episode_steps(starts: np.ndarray, n: int) -> np.ndarray:
+    """Each transition's step within its episode, from the episodes' first rows."""
+    return np.arange(n) - np.repeat(starts, np.diff(np.append(starts, n)))
+
+
+def plot(weights: np.ndarray, is_expert: np.ndarray, cap: float | None, title: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    log_w = np.log(np.maximum(weights, 1e-30))
+    bins = np.linspace(max(log_w.min(), -30.0), log_w.max() + 1e-6, 80)
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    for mask, name in ((is_expert, "expert provenance"), (~is_expert, "non-expert")):
+        ax.hist(np.clip(log_w[mask], bins[0], None), bins=bins, density=True, alpha=0.5, label=f"{name} (n={mask.sum()})")
+    ax.set_xlabel("log w" + (f" (cap at log {cap:g} = {np.log(cap):.1f})" if cap is not None else " (uncapped)"))
+    ax.set_ylabel("density")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", type=Path, nargs="+", required=True,
+                        help=f"sweep run folders (runs/sweep/<algorithm>/...) of {', '.join(WEIGHTS)}")
+    parser.add_argument("--out", type=Path, default=None, help="default results/<algorithm>_weights")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    for run in args.run:
+        spec, columns, is_expert, steps = mixture_weights(run)
+        report = {"run": str(run), "algorithm": spec["algorithm"], "dataset": spec["dataset"], "seed": spec["seed"],
+                  "steps": spec["steps"], "checkpoint_step": spec["checkpoint_step"],
+                  **summary(columns["weight"], is_expert, steps, spec["cap"])}
+        if "reward" in columns:
+            report["discriminator_reward"] = reward_summary(columns["reward"], is_expert)
+        out = args.out or RESULTS / f"{spec['algorithm']}_weights"
+        stem = f"{spec['dataset']}-{run.name}"
+        with atomic_file(out / f"{stem}.json") as tmp:
+            tmp.write_text(json.dumps(report, indent=1) + "\n")
+        plot(columns["weight"], is_expert, spec["cap"],
+             f"{spec['algorithm']} on {spec['dataset']}, seed {spec['seed']}, step {spec['checkpoint_step']}",
+             out / f"{stem}.png")
+        print(json.dumps(report))
+
+
+if __name__ == "__main__":
+    main()
