@@ -1,21 +1,29 @@
-"""Where a weighted-BC run's weights fall: on the mixture's expert or non-expert transitions.
+"""Where a run's learned signal falls on the mixture: on its expert or non-expert transitions.
 
 ReCOIL's and SMODICE's policies are weighted BC on the mixture, so they can imitate the expert
-only as far as the weights single out the expert's transitions inside it:
+only as far as the weights single out the expert's transitions inside it; ORIL's and RCE's are
+TD3+BC on a critic (built on a discriminator's reward for ORIL, a classifier of reaching expert
+states for RCE), so they can only as far as that critic does:
 
 - recoil: the AWR weights ``w = min(exp(3 (min Q' - V)), 100)`` (``ReCOIL.advantage_weights``);
 - smodice: the importance weights ``w = exp(e)``, ``e = r + gamma V(s') - V(s)`` with the frozen
   discriminator's reward ``r`` (``SMODICE.importance_weights``), uncapped; that reward is split
-  by provenance too, since it is what tells the two kinds of state apart.
+  by provenance too, since it is what tells the two kinds of state apart;
+- oril: the frozen discriminator's reward, the first critic's ``Q(s, a)`` at the data's action,
+  and the actor's squared error to that action (per action dimension, as TD3+BC's BC term
+  averages it): low on the expert's transitions where the policy imitates the expert;
+- rce: the same without a reward, ``Q`` being the first classifier's probability ``C(s, a)``
+  that the future reaches an expert state.
 
-This reads a run's checkpoint (a finished or running sweep run), recomputes the weights on every
+This reads a run's checkpoint (a finished or running sweep run), recomputes these on every
 mixture transition as the run sees it (its precision, standardisation and absorbing state) and
-splits them by provenance (``is_expert``, read here for analysis only, never by a method): mean
-and median weight, the fraction at the cap (recoil), and the expert transitions' share of the
-total weight against their share of the data; then the median and fraction capped by the
-transitions' step within their episode (the first 50 steps are where random and expert states
-overlap: a random hopper episode lasts about 22 steps). It draws the two groups' histograms of
-``log w``.
+splits them by provenance (``is_expert``, read here for analysis only, never by a method). For
+weights: mean and median weight, the fraction at the cap (recoil), and the expert transitions'
+share of the total weight against their share of the data; then the median and fraction capped
+by the transitions' step within their episode (the first 50 steps are where random and expert
+states overlap: a random hopper episode lasts about 22 steps), and the two groups' histograms
+of ``log w``. For oril and rce: each quantity's mean and median by provenance, and the
+histograms of ``Q``.
 
     python benchmarks/policy_weights.py --run runs/sweep/recoil/halfcheetah-random+expert/seed0-100000-bf16-compiled
 
@@ -51,13 +59,25 @@ def smodice_weights(learner: Learner, chunk: dict) -> dict[str, torch.Tensor]:
             "reward": learner.algorithm.discriminator.reward(chunk)}
 
 
-WEIGHTS = {"recoil": recoil_weights, "smodice": smodice_weights}
+def td3bc_values(learner: Learner, chunk: dict) -> dict[str, torch.Tensor]:
+    td3bc, obs, actions = learner.algorithm.td3bc, chunk["observations"], chunk["actions"]
+    return {"q": td3bc.q_value(td3bc.critic(obs, actions)[0]), "action_error": (td3bc.actor(obs) - actions).pow(2).mean(-1)}
+
+
+def oril_values(learner: Learner, chunk: dict) -> dict[str, torch.Tensor]:
+    return {"reward": learner.algorithm.discriminator.reward(chunk), **td3bc_values(learner, chunk)}
+
+
+WEIGHTS = {"recoil": recoil_weights, "smodice": smodice_weights, "oril": oril_values, "rce": td3bc_values}
+# what the TD3+BC methods' "q" column is
+VALUE_LABELS = {"oril": "Q(s, a) of the first critic at the data's action",
+                "rce": "C(s, a) of the first critic (classifier) at the data's action"}
 
 
 @torch.no_grad()
 def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """The run's spec, the weights (and for smodice the reward) on every mixture transition, the
-    transitions' provenance and their step within their episode."""
+    """The run's spec, its columns (``WEIGHTS``) on every mixture transition, the transitions'
+    provenance and their step within their episode."""
     spec = json.loads((run / "run.json").read_text())
     if spec["algorithm"] not in WEIGHTS:
         raise SystemExit(f"{run} is a {spec['algorithm']} run; this reads the weights of {', '.join(WEIGHTS)}")
@@ -100,10 +120,17 @@ def summary(weights: np.ndarray, is_expert: np.ndarray, episode_step: np.ndarray
             **_groups(weights, is_expert, cap), "by_episode_step": bands}
 
 
+def by_provenance(values: np.ndarray, is_expert: np.ndarray) -> dict:
+    return {group: {"mean": float(v.mean()), "median": float(np.median(v))}
+            for group, v in (("expert", values[is_expert]), ("non_expert", values[~is_expert]))}
+
+
 def reward_summary(reward: np.ndarray, is_expert: np.ndarray) -> dict:
     """The discriminator's reward (its logit, about log d^E/d^O) by provenance."""
-    return {group: {"mean": float(r.mean()), "median": float(np.median(r)), "fraction_positive": float((r > 0).mean())}
-            for group, r in (("expert", reward[is_expert]), ("non_expert", reward[~is_expert]))}
+    summary = by_provenance(reward, is_expert)
+    for group, mask in (("expert", is_expert), ("non_expert", ~is_expert)):
+        summary[group]["fraction_positive"] = float((reward[mask] > 0).mean())
+    return summary
 
 
 def episode_steps(starts: np.ndarray, n: int) -> np.ndarray:
@@ -111,18 +138,18 @@ def episode_steps(starts: np.ndarray, n: int) -> np.ndarray:
     return np.arange(n) - np.repeat(starts, np.diff(np.append(starts, n)))
 
 
-def plot(weights: np.ndarray, is_expert: np.ndarray, cap: float | None, title: str, path: Path) -> None:
+def plot(values: np.ndarray, is_expert: np.ndarray, low: float, xlabel: str, title: str, path: Path) -> None:
+    """The two groups' histograms of ``values``, those below ``low`` drawn in its bin."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    log_w = np.log(np.maximum(weights, 1e-30))
-    bins = np.linspace(max(log_w.min(), -30.0), log_w.max() + 1e-6, 80)
+    bins = np.linspace(max(values.min(), low), values.max() + 1e-6, 80)
     fig, ax = plt.subplots(figsize=(6, 3.4))
     for mask, name in ((is_expert, "expert provenance"), (~is_expert, "non-expert")):
-        ax.hist(np.clip(log_w[mask], bins[0], None), bins=bins, density=True, alpha=0.5, label=f"{name} (n={mask.sum()})")
-    ax.set_xlabel("log w" + (f" (cap at log {cap:g} = {np.log(cap):.1f})" if cap is not None else " (uncapped)"))
+        ax.hist(np.clip(values[mask], bins[0], None), bins=bins, density=True, alpha=0.5, label=f"{name} (n={mask.sum()})")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("density")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
@@ -142,17 +169,26 @@ def main() -> None:
     for run in args.run:
         spec, columns, is_expert, steps = mixture_weights(run)
         report = {"run": str(run), "algorithm": spec["algorithm"], "dataset": spec["dataset"], "seed": spec["seed"],
-                  "steps": spec["steps"], "checkpoint_step": spec["checkpoint_step"],
-                  **summary(columns["weight"], is_expert, steps, spec["cap"])}
+                  "steps": spec["steps"], "checkpoint_step": spec["checkpoint_step"]}
+        if "weight" in columns:
+            report |= summary(columns["weight"], is_expert, steps, spec["cap"])
         if "reward" in columns:
             report["discriminator_reward"] = reward_summary(columns["reward"], is_expert)
+        for key in ("q", "action_error"):
+            if key in columns:
+                report[key] = by_provenance(columns[key], is_expert)
         out = args.out or RESULTS / f"{spec['algorithm']}_weights"
         stem = f"{spec['dataset']}-{run.name}"
         with atomic_file(out / f"{stem}.json") as tmp:
             tmp.write_text(json.dumps(report, indent=1) + "\n")
-        plot(columns["weight"], is_expert, spec["cap"],
-             f"{spec['algorithm']} on {spec['dataset']}, seed {spec['seed']}, step {spec['checkpoint_step']}",
-             out / f"{stem}.png")
+        title = f"{spec['algorithm']} on {spec['dataset']}, seed {spec['seed']}, step {spec['checkpoint_step']}"
+        if "weight" in columns:
+            cap = spec["cap"]
+            plot(np.log(np.maximum(columns["weight"], 1e-30)), is_expert, -30.0,
+                 "log w" + (f" (cap at log {cap:g} = {np.log(cap):.1f})" if cap is not None else " (uncapped)"),
+                 title, out / f"{stem}.png")
+        else:
+            plot(columns["q"], is_expert, -np.inf, VALUE_LABELS[spec["algorithm"]], title, out / f"{stem}.png")
         print(json.dumps(report))
 
 
