@@ -80,7 +80,7 @@ def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, dict[str, np.
     provenance and their step within their episode."""
     spec = json.loads((run / "run.json").read_text())
     if spec["algorithm"] not in WEIGHTS:
-        raise SystemExit(f"{run} is a {spec['algorithm']} run; this reads the weights of {', '.join(WEIGHTS)}")
+        raise SystemExit(f"{run} is a {spec['algorithm']} run; this reads runs of {', '.join(WEIGHTS)}")
     dataset = load_dataset(spec["dataset"])
     state = checkpoints.load(run / "checkpoint.pt")
     checkpoints.check_dataset(run / "checkpoint.pt", state, dataset)
@@ -101,8 +101,12 @@ def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, dict[str, np.
             np.asarray(dataset.offline.is_expert), steps)
 
 
+def by_provenance(values: np.ndarray, is_expert: np.ndarray) -> dict[str, np.ndarray]:
+    return {"expert": values[is_expert], "non_expert": values[~is_expert]}
+
+
 def _groups(weights: np.ndarray, is_expert: np.ndarray, cap: float | None) -> dict:
-    groups = {"expert": weights[is_expert], "non_expert": weights[~is_expert]}
+    groups = by_provenance(weights, is_expert)
     out = {"transitions": {k: int(len(v)) for k, v in groups.items()},
            "median_weight": {k: float(np.median(v)) if len(v) else None for k, v in groups.items()}}
     if cap is not None:
@@ -120,17 +124,18 @@ def summary(weights: np.ndarray, is_expert: np.ndarray, episode_step: np.ndarray
             **_groups(weights, is_expert, cap), "by_episode_step": bands}
 
 
-def by_provenance(values: np.ndarray, is_expert: np.ndarray) -> dict:
-    return {group: {"mean": float(v.mean()), "median": float(np.median(v))}
-            for group, v in (("expert", values[is_expert]), ("non_expert", values[~is_expert]))}
+def _mean_median(values: np.ndarray) -> dict:
+    return {"mean": float(values.mean()), "median": float(np.median(values))}
+
+
+def mean_median(values: np.ndarray, is_expert: np.ndarray) -> dict:
+    return {group: _mean_median(v) for group, v in by_provenance(values, is_expert).items()}
 
 
 def reward_summary(reward: np.ndarray, is_expert: np.ndarray) -> dict:
     """The discriminator's reward (its logit, about log d^E/d^O) by provenance."""
-    summary = by_provenance(reward, is_expert)
-    for group, mask in (("expert", is_expert), ("non_expert", ~is_expert)):
-        summary[group]["fraction_positive"] = float((reward[mask] > 0).mean())
-    return summary
+    return {group: _mean_median(r) | {"fraction_positive": float((r > 0).mean())}
+            for group, r in by_provenance(reward, is_expert).items()}
 
 
 def episode_steps(starts: np.ndarray, n: int) -> np.ndarray:
@@ -176,19 +181,21 @@ def main() -> None:
             report["discriminator_reward"] = reward_summary(columns["reward"], is_expert)
         for key in ("q", "action_error"):
             if key in columns:
-                report[key] = by_provenance(columns[key], is_expert)
+                report[key] = mean_median(columns[key], is_expert)
         out = args.out or RESULTS / f"{spec['algorithm']}_weights"
         stem = f"{spec['dataset']}-{run.name}"
         with atomic_file(out / f"{stem}.json") as tmp:
             tmp.write_text(json.dumps(report, indent=1) + "\n")
-        title = f"{spec['algorithm']} on {spec['dataset']}, seed {spec['seed']}, step {spec['checkpoint_step']}"
         if "weight" in columns:
             cap = spec["cap"]
-            plot(np.log(np.maximum(columns["weight"], 1e-30)), is_expert, -30.0,
-                 "log w" + (f" (cap at log {cap:g} = {np.log(cap):.1f})" if cap is not None else " (uncapped)"),
-                 title, out / f"{stem}.png")
+            histogram = (np.log(np.maximum(columns["weight"], 1e-30)), -30.0,
+                         "log w" + (f" (cap at log {cap:g} = {np.log(cap):.1f})" if cap is not None else " (uncapped)"))
         else:
-            plot(columns["q"], is_expert, -np.inf, VALUE_LABELS[spec["algorithm"]], title, out / f"{stem}.png")
+            histogram = (columns["q"], -np.inf, VALUE_LABELS[spec["algorithm"]])
+        values, low, xlabel = histogram
+        plot(values, is_expert, low, xlabel,
+             f"{spec['algorithm']} on {spec['dataset']}, seed {spec['seed']}, step {spec['checkpoint_step']}",
+             out / f"{stem}.png")
         print(json.dumps(report))
 
 
