@@ -25,9 +25,9 @@ states overlap: a random hopper episode lasts about 22 steps), and the two group
 of ``log w``. For oril and rce: each quantity's mean and median by provenance, and the
 histograms of ``Q``.
 
-    python benchmarks/policy_weights.py --run runs/sweep/recoil/halfcheetah-random+expert/seed0-100000-bf16-compiled
+    python benchmarks/by_provenance.py --run runs/sweep/recoil/halfcheetah-random+expert/seed0-100000-bf16-compiled
 
-Writes ``<out>/<dataset>-<run>.{json,png}`` (default ``results/<algorithm>_weights``).
+Writes ``<out>/<dataset>-<run>.{json,png}`` (default ``results/by_provenance/<algorithm>``).
 """
 from __future__ import annotations
 
@@ -91,7 +91,7 @@ def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, dict[str, np.
     offline = learner.data.offline
     columns: dict[str, list[np.ndarray]] = {}
     with learner.autocast:
-        for start in tqdm(range(0, n, chunk), desc=f"weights at step {state['step']}"):
+        for start in tqdm(range(0, n, chunk), desc=f"{spec['algorithm']} at step {state['step']}"):
             rows = {key: getattr(offline, key)[start:min(start + chunk, n)] for key in CHUNK_KEYS}
             for key, value in WEIGHTS[spec["algorithm"]](learner, rows).items():
                 columns.setdefault(key, []).append(value.float().numpy())
@@ -168,7 +168,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", type=Path, nargs="+", required=True,
                         help=f"sweep run folders (runs/sweep/<algorithm>/...) of {', '.join(WEIGHTS)}")
-    parser.add_argument("--out", type=Path, default=None, help="default results/<algorithm>_weights")
+    parser.add_argument("--out", type=Path, default=None, help="default results/by_provenance/<algorithm>")
     args = parser.parse_args()
     torch.set_num_threads(1)
     for run in args.run:
@@ -182,7 +182,7 @@ def main() -> None:
         for key in ("q", "action_error"):
             if key in columns:
                 report[key] = mean_median(columns[key], is_expert)
-        out = args.out or RESULTS / f"{spec['algorithm']}_weights"
+        out = args.out or RESULTS / "by_provenance" / spec["algorithm"]
         stem = f"{spec['dataset']}-{run.name}"
         with atomic_file(out / f"{stem}.json") as tmp:
             tmp.write_text(json.dumps(report, indent=1) + "\n")
