@@ -68,19 +68,19 @@ def oril_values(learner: Learner, chunk: dict) -> dict[str, torch.Tensor]:
     return {"reward": learner.algorithm.discriminator.reward(chunk), **td3bc_values(learner, chunk)}
 
 
-WEIGHTS = {"recoil": recoil_weights, "smodice": smodice_weights, "oril": oril_values, "rce": td3bc_values}
+COLUMNS = {"recoil": recoil_weights, "smodice": smodice_weights, "oril": oril_values, "rce": td3bc_values}
 # what the TD3+BC methods' "q" column is
 VALUE_LABELS = {"oril": "Q(s, a) of the first critic at the data's action",
                 "rce": "C(s, a) of the first critic (classifier) at the data's action"}
 
 
 @torch.no_grad()
-def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """The run's spec, its columns (``WEIGHTS``) on every mixture transition, the transitions'
+def mixture_columns(run: Path, chunk: int = 65_536) -> tuple[dict, dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """The run's spec, its columns (``COLUMNS``) on every mixture transition, the transitions'
     provenance and their step within their episode."""
     spec = json.loads((run / "run.json").read_text())
-    if spec["algorithm"] not in WEIGHTS:
-        raise SystemExit(f"{run} is a {spec['algorithm']} run; this reads runs of {', '.join(WEIGHTS)}")
+    if spec["algorithm"] not in COLUMNS:
+        raise SystemExit(f"{run} is a {spec['algorithm']} run; this reads runs of {', '.join(COLUMNS)}")
     dataset = load_dataset(spec["dataset"])
     state = checkpoints.load(run / "checkpoint.pt")
     checkpoints.check_dataset(run / "checkpoint.pt", state, dataset)
@@ -93,7 +93,7 @@ def mixture_weights(run: Path, chunk: int = 65_536) -> tuple[dict, dict[str, np.
     with learner.autocast:
         for start in tqdm(range(0, n, chunk), desc=f"{spec['algorithm']} at step {state['step']}"):
             rows = {key: getattr(offline, key)[start:min(start + chunk, n)] for key in CHUNK_KEYS}
-            for key, value in WEIGHTS[spec["algorithm"]](learner, rows).items():
+            for key, value in COLUMNS[spec["algorithm"]](learner, rows).items():
                 columns.setdefault(key, []).append(value.float().numpy())
     cap = getattr(learner.config, "awr_max_weight", None)
     steps = episode_steps(np.asarray(dataset.offline.episode_starts), n)
@@ -167,12 +167,12 @@ def plot(values: np.ndarray, is_expert: np.ndarray, low: float, xlabel: str, tit
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", type=Path, nargs="+", required=True,
-                        help=f"sweep run folders (runs/sweep/<algorithm>/...) of {', '.join(WEIGHTS)}")
+                        help=f"sweep run folders (runs/sweep/<algorithm>/...) of {', '.join(COLUMNS)}")
     parser.add_argument("--out", type=Path, default=None, help="default results/by_provenance/<algorithm>")
     args = parser.parse_args()
     torch.set_num_threads(1)
     for run in args.run:
-        spec, columns, is_expert, steps = mixture_weights(run)
+        spec, columns, is_expert, steps = mixture_columns(run)
         report = {"run": str(run), "algorithm": spec["algorithm"], "dataset": spec["dataset"], "seed": spec["seed"],
                   "steps": spec["steps"], "checkpoint_step": spec["checkpoint_step"]}
         if "weight" in columns:
@@ -188,11 +188,10 @@ def main() -> None:
             tmp.write_text(json.dumps(report, indent=1) + "\n")
         if "weight" in columns:
             cap = spec["cap"]
-            histogram = (np.log(np.maximum(columns["weight"], 1e-30)), -30.0,
-                         "log w" + (f" (cap at log {cap:g} = {np.log(cap):.1f})" if cap is not None else " (uncapped)"))
+            values, low = np.log(np.maximum(columns["weight"], 1e-30)), -30.0
+            xlabel = "log w" + (f" (cap at log {cap:g} = {np.log(cap):.1f})" if cap is not None else " (uncapped)")
         else:
-            histogram = (columns["q"], -np.inf, VALUE_LABELS[spec["algorithm"]])
-        values, low, xlabel = histogram
+            values, low, xlabel = columns["q"], -np.inf, VALUE_LABELS[spec["algorithm"]]
         plot(values, is_expert, low, xlabel,
              f"{spec['algorithm']} on {spec['dataset']}, seed {spec['seed']}, step {spec['checkpoint_step']}",
              out / f"{stem}.png")
