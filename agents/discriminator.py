@@ -35,17 +35,18 @@ from torch.nn import functional as F
 
 from agents.algorithm import Algorithm, Stateful
 from agents.networks import adam, mlp
+from agents.options import BATCH, LR, NON_NEGATIVE, WIDTH, option
 
 
 @dataclass
 class DiscriminatorOptions:
     state_only: bool = True  # D(s), what the released runs used (module docstring); False: D(s, a)
     train_first_layer: bool = False  # released: only the trunk after the first layer is trained
-    disc_steps: int = 4000  # 1000 epochs x ceil(1000 expert transitions / 256 per batch)
-    disc_batch_size: int = 256  # per source, as the released DataLoaders
-    disc_lr: float = 3e-4
-    grad_penalty: float = 10.0
-    disc_hidden: int = 256
+    disc_steps: int = option(4000, ge=0, le=100_000_000)  # 1000 epochs x ceil(1000 expert transitions / 256 per batch)
+    disc_batch_size: int = option(256, **BATCH)  # per source, as the released DataLoaders
+    disc_lr: float = option(3e-4, **LR)
+    grad_penalty: float = option(10.0, **NON_NEGATIVE)
+    disc_hidden: int = option(256, **WIDTH)
 
 
 class Discriminator(Stateful):

@@ -8,9 +8,9 @@ which Python reads as inf, nor NaN). Ranges are declared next to the fields with
 
     lr: float = option(3e-4, gt=0, le=1)
 
-Fields declared without one get the range ``COMMON`` gives their name (the hyperparameters
-every algorithm shares: learning rates, batch sizes, widths, discount...), so each algorithm's
-options are checked even before its own file declares any. No default changes.
+Every int and float field of a registered algorithm's Config is declared so
+(``tests/test_agents/test_algorithm.py`` checks it); ``option(default)`` with no bounds says
+"any finite number" on purpose.
 """
 from __future__ import annotations
 
@@ -63,23 +63,6 @@ DISCOUNT = dict(ge=0, lt=1)  # gamma
 POLYAK = dict(gt=0, le=1)  # tau
 POSITIVE = dict(gt=0)
 NON_NEGATIVE = dict(ge=0)
-_LR, _BATCH, _WIDTH, _POSITIVE, _NON_NEGATIVE = (Check(**r) for r in (LR, BATCH, WIDTH, POSITIVE, NON_NEGATIVE))
-# Ranges by field name, for fields declared without ``option`` (the Configs of recoil.py,
-# smodice.py and discriminator.py, until they declare their own next to their fields).
-COMMON: dict[str, Check] = {
-    "lr": _LR, "value_lr": _LR, "policy_lr": _LR, "actor_lr": _LR, "critic_lr": _LR, "entropy_lr": _LR,
-    "disc_lr": _LR,
-    "batch_size": _BATCH, "disc_batch_size": _BATCH,
-    "hidden": _WIDTH, "disc_hidden": _WIDTH,
-    "gamma": Check(**DISCOUNT),
-    "tau": Check(**POLYAK),
-    "beta": Check(gt=0, lt=1),  # a mixture weight: 0 or 1 leaves one distribution out (or divides by zero)
-    "alpha": _POSITIVE, "temperature": _POSITIVE, "awr_temperature": _POSITIVE, "max_clip": _POSITIVE,
-    "value_weight_decay": _NON_NEGATIVE, "grad_penalty": _NON_NEGATIVE,
-    "disc_steps": Check(ge=0, le=100_000_000),
-    "policy_freq": Check(ge=1, le=1_000_000),
-    "policy_noise": _NON_NEGATIVE, "noise_clip": _NON_NEGATIVE,
-}
 
 
 def _kinds(annotation) -> tuple[set[type], bool]:
@@ -139,7 +122,7 @@ def check_options(config_cls: type, options: dict, owner: str) -> dict:
         if typed is None:
             raise ValueError(f"{owner}: {key} must be {_describe(kinds, optional)}; got {value!r} "
                              f"(default {default!r}).")
-        check = field.metadata.get("check") or COMMON.get(key)
+        check = field.metadata.get("check")
         if check is not None and not isinstance(typed, bool) and (problem := check.problem(typed)) is not None:
             raise ValueError(f"{owner}: {key} must be {problem}; got {value!r} (default {default!r}).")
         checked[key] = typed

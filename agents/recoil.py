@@ -21,6 +21,7 @@ from agents.ivlearn import DualV
 from agents.algorithm import Algorithm
 from agents.losses import weighted_log_likelihood_loss
 from agents.networks import GaussianPolicy, TwinQ, ValueNet, adam, orthogonal_init, polyak
+from agents.options import BATCH, DISCOUNT, LR, NON_NEGATIVE, POLYAK, POSITIVE, WIDTH, option
 
 
 def recoil_extraction_weights(w_expert: torch.Tensor, w_offline: torch.Tensor, beta: float,
@@ -125,19 +126,19 @@ def judge_critic_run(result: dict, steps: int | None = None) -> tuple[str | None
 
 @dataclass
 class ReCOILConfig:
-    temperature: float = 5.0  # the V loss temperature ("loss_temp"; 5.0 for hopper-random); per task: TASK_SETTINGS
+    temperature: float = option(5.0, **POSITIVE)  # the V loss temperature ("loss_temp"; 5.0 for hopper-random); per task: TASK_SETTINGS
     layernorm: bool = False  # LayerNorm before each ReLU of V (released option; "walker and halfcheetah benefit")
     orthogonal_init: bool = True  # released default_init: orthogonal, gain sqrt(2), zero bias, heads included
-    max_clip: float = 7.0
-    awr_temperature: float = 3.0  # exp(3 (Q - V)) policy weights, capped at 100
-    awr_max_weight: float = 100.0
-    expert_q: float = 200.0  # Q target of expert pairs, 2 / (1 - gamma)
-    reward_gap: float = 2.0  # mixture pairs: -2 + gamma mask V(s'); terminal: -200
-    gamma: float = 0.99
-    tau: float = 0.005
-    lr: float = 3e-4  # actor lr decays to 0 on a cosine schedule over the run
-    batch_size: int = 1024
-    hidden: int = 256
+    max_clip: float = option(7.0, **POSITIVE)
+    awr_temperature: float = option(3.0, **POSITIVE)  # exp(3 (Q - V)) policy weights, capped at 100
+    awr_max_weight: float = option(100.0, **POSITIVE)
+    expert_q: float = option(200.0, **POSITIVE)  # Q target of expert pairs, 2 / (1 - gamma)
+    reward_gap: float = option(2.0, **NON_NEGATIVE)  # mixture pairs: -2 + gamma mask V(s'); terminal: -200
+    gamma: float = option(0.99, **DISCOUNT)
+    tau: float = option(0.005, **POLYAK)
+    lr: float = option(3e-4, **LR)  # actor lr decays to 0 on a cosine schedule over the run
+    batch_size: int = option(1024, **BATCH)
+    hidden: int = option(256, **WIDTH)
 
 
 class ReCOIL(Algorithm):
@@ -263,14 +264,14 @@ class ReCOIL(Algorithm):
 @dataclass
 class ReCOILEq15Config:
     divergence: str = "chi2"  # Table 3
-    beta: float = 0.5  # mixture weight; equal expert and offline batches sample d_mix at 0.5
-    alpha: float = 0.1  # temperature (Table 3)
-    gamma: float = 0.99
+    beta: float = option(0.5, gt=0, lt=1)  # mixture weight; equal expert and offline batches sample d_mix at 0.5
+    alpha: float = option(0.1, **POSITIVE)  # temperature (Table 3)
+    gamma: float = option(0.99, **DISCOUNT)
     semi_gradient: bool = False  # stop the gradient through gamma V(s') (X-QL style) or not
-    value_lr: float = 3e-4  # Table 3
-    policy_lr: float = 3e-5  # Table 3
-    batch_size: int = 1024  # per source, as the released code (1024 expert + 1024 offline)
-    hidden: int = 256
+    value_lr: float = option(3e-4, **LR)  # Table 3
+    policy_lr: float = option(3e-5, **LR)  # Table 3
+    batch_size: int = option(1024, **BATCH)  # per source, as the released code (1024 expert + 1024 offline)
+    hidden: int = option(256, **WIDTH)
     clip_negative_weights: bool = True
     standardize: bool = False
     absorbing: bool = False

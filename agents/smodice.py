@@ -41,6 +41,7 @@ from agents.discriminator import Discriminator, DiscriminatorOptions, Discrimina
 from agents.divergences import get_divergence
 from agents.losses import weighted_log_likelihood_loss
 from agents.networks import TanhGaussianPolicy, ValueNet, adam
+from agents.options import BATCH, DISCOUNT, LR, NON_NEGATIVE, WIDTH, option
 
 CHI2_TEMPERATURE = 0.5  # SMODICE's f(t) = (t - 1)^2 / 2 is Table 2's Pearson f at temperature 1/2
 
@@ -48,14 +49,14 @@ CHI2_TEMPERATURE = 0.5  # SMODICE's f(t) = (t - 1)^2 / 2 is Table 2's Pearson f 
 @dataclass
 class SMODICEConfig(DiscriminatorOptions):
     divergence: str = "reverse_kl"  # released --f kl (MuJoCo default); "chi2" is --f chi (kitchen)
-    gamma: float = 0.99
-    value_lr: float = 3e-4
-    value_weight_decay: float = 1e-4  # v_l2_reg, as Adam's (coupled) weight decay
-    policy_lr: float = 3e-4
-    entropy_lr: float = 3e-4
-    target_entropy: float | None = None  # None: -|A|
-    batch_size: int = 512
-    hidden: int = 256
+    gamma: float = option(0.99, **DISCOUNT)
+    value_lr: float = option(3e-4, **LR)
+    value_weight_decay: float = option(1e-4, **NON_NEGATIVE)  # v_l2_reg, as Adam's (coupled) weight decay
+    policy_lr: float = option(3e-4, **LR)
+    entropy_lr: float = option(3e-4, **LR)
+    target_entropy: float | None = option(None)  # any finite number; None: -|A|
+    batch_size: int = option(512, **BATCH)
+    hidden: int = option(256, **WIDTH)
     standardize: bool = True
     absorbing: bool = True
 

@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import tempfile
+import typing
 from pathlib import Path
 
 import gymnasium as gym
@@ -494,6 +495,8 @@ def test_an_out_that_is_a_file_or_unwritable_is_refused_before_training(make, sm
     ("recoil", {"tau": float("nan")}, "recoil: tau must be a finite number"),
     ("recoil", {"temperature": 0}, "recoil: temperature must be > 0"),
     ("oril", {"disc_steps": True}, "oril: disc_steps must be an integer; got True"),
+    ("recoil", {"awr_max_weight": -1.0}, "recoil: awr_max_weight must be > 0; got -1.0"),
+    ("smodice", {"grad_penalty": -10.0}, "smodice: grad_penalty must be >= 0; got -10.0"),
 ])
 def test_bad_options_are_clear_errors_before_anything_runs(name, options, message, small_dataset):
     from agents import train
@@ -520,6 +523,21 @@ def test_bad_options_on_the_command_line(capsys):
         assert message in capsys.readouterr().err
     assert train_cli(["bc", "--steps", "1", "--sizes", SIZES, "--eval-episodes", "0"]) == 2
     assert "eval_episodes must be >= 1" in capsys.readouterr().err
+
+
+def test_every_numeric_option_declares_its_range():
+    """A number taken without a range (a negative batch size, a zero temperature) fails far from
+    the cause, or not at all: every int/float field is an ``option``, unbounded only on purpose."""
+    from agents import ALGORITHMS
+
+    undeclared = []
+    for name, cls in ALGORITHMS.items():
+        hints = typing.get_type_hints(cls.Config)
+        for field in dataclasses.fields(cls.Config):
+            kinds = set(typing.get_args(hints[field.name]) or (hints[field.name],))
+            if kinds & {int, float} and "check" not in field.metadata:
+                undeclared.append(f"{name}.{field.name}")
+    assert undeclared == []
 
 
 def test_every_default_config_passes_its_own_checks():
