@@ -9,7 +9,7 @@ which Python reads as inf, nor NaN). Ranges are declared next to the fields with
     lr: float = option(3e-4, gt=0, le=1)
 
 Every int and float field of a registered algorithm's Config is declared so
-(``tests/test_agents/test_algorithm.py`` checks it); ``option(default)`` with no bounds says
+(``tests/test_reliability.py`` checks it); ``option(default)`` with no bounds says
 "any finite number" on purpose.
 """
 from __future__ import annotations

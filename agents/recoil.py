@@ -126,7 +126,8 @@ def judge_critic_run(result: dict, steps: int | None = None) -> tuple[str | None
 
 @dataclass
 class ReCOILConfig:
-    temperature: float = option(5.0, **POSITIVE)  # the V loss temperature ("loss_temp"; 5.0 for hopper-random); per task: TASK_SETTINGS
+    # The V loss temperature ("loss_temp"; 5.0 for hopper-random); per task: TASK_SETTINGS.
+    temperature: float = option(5.0, **POSITIVE)
     layernorm: bool = False  # LayerNorm before each ReLU of V (released option; "walker and halfcheetah benefit")
     orthogonal_init: bool = True  # released default_init: orthogonal, gain sqrt(2), zero bias, heads included
     max_clip: float = option(7.0, **POSITIVE)
