@@ -529,13 +529,13 @@ def test_every_numeric_option_declares_its_range():
     """A number taken without a range (a negative batch size, a zero temperature) fails far from
     the cause, or not at all: every int/float field is an ``option``, unbounded only on purpose."""
     from agents import ALGORITHMS
+    from agents.options import _kinds  # how check_options reads an annotation, Unions included
 
     undeclared = []
     for name, cls in ALGORITHMS.items():
         hints = typing.get_type_hints(cls.Config)
         for field in dataclasses.fields(cls.Config):
-            kinds = set(typing.get_args(hints[field.name]) or (hints[field.name],))
-            if kinds & {int, float} and "check" not in field.metadata:
+            if _kinds(hints[field.name])[0] & {int, float} and "check" not in field.metadata:
                 undeclared.append(f"{name}.{field.name}")
     assert undeclared == []
 
