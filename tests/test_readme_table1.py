@@ -1,0 +1,74 @@
+"""The README's Table 1 is kept by hand, beside `results/table1.md` which `imitate-sweep table`
+writes: every number in it must be the one the committed result files give."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from agents.table import final_score, load_results, paper_scores
+
+ROOT = Path(__file__).resolve().parents[1]
+STEPS = 100_000
+COLUMN = re.compile(r"`(\w+)` \((\w+)\)")  # "`recoil` (bf16)"
+
+
+def readme_table() -> tuple[list[tuple[str, str]], list[list[str]]]:
+    """The (algorithm, precision) of each method column, and the rows' cells, of the README's
+    Table 1 (the first Markdown table of its "## Table 1" section)."""
+    text = (ROOT / "README.md").read_text()
+    section = text[text.index("## Table 1"):].split("\n## ")[0]
+    lines = [line for line in section.splitlines() if line.startswith("| ")]
+    header = [cell.strip() for cell in lines[0].strip("|").split("|")]
+    methods = [COLUMN.fullmatch(cell).groups() for cell in header[1::2]]
+    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in lines[1:]]
+    return methods, rows
+
+
+def expected(results: list[dict], paper: tuple[float, float] | None) -> tuple[str, str]:
+    """The README's two cells for one method and dataset: "mean ± std [paper]" and the seeds."""
+    by_seed = {r["seed"]: final_score(r, "d4rl") for r in results}
+    bracket = f" [{paper[0]:.2f} ± {paper[1]:.2f}]" if paper else ""
+    if not by_seed:
+        return ("-" + bracket if paper else ""), ""
+    scores = list(by_seed.values())
+    summary = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}"
+    if len(by_seed) < 3:
+        summary += f" (seed{'s' if len(by_seed) > 1 else ''} {', '.join(str(s) for s in sorted(by_seed))})"
+    seeds = ", ".join(f"{by_seed[s]:.1f}" if s in by_seed else "-" for s in range(3))
+    return summary + bracket, seeds
+
+
+def test_every_number_of_the_readme_table_is_the_result_files():
+    methods, rows = readme_table()
+    paper, _ = paper_scores()
+    current, superseded = load_results(ROOT / "results/runs"), load_results(ROOT / "results/superseded")
+    assert len(rows) >= 12
+    wrong = []
+    for row in rows:
+        name = row[0]
+        is_superseded = "superseded" in name
+        dataset = name.split(" (")[0]
+        pool = superseded if is_superseded else current
+        for column, (algorithm, precision) in enumerate(methods):
+            results = [r for r in pool if r["algorithm"] == algorithm and r["precision"] == precision
+                       and r["steps"] == STEPS and r.get("dataset_key", r["dataset"]) == dataset]
+            cells = row[1 + 2 * column: 3 + 2 * column]
+            if is_superseded and not results:
+                want = ("", "")
+            else:
+                want = expected(results, None if is_superseded else paper.get((algorithm, dataset)))
+            if tuple(cells) != want:
+                wrong.append(f"{name}, {algorithm}: README {cells}, result files {list(want)}")
+    assert not wrong, "\n".join(wrong)
+
+
+def test_the_readme_counts_the_finished_runs():
+    text = (ROOT / "README.md").read_text()
+    section = text[text.index("## Table 1"):].split("\n## ")[0]
+    counts = dict(re.findall(r"(\w+) (\d+) of 36", section.split("Where we match the paper")[1][:200]))
+    results = load_results(ROOT / "results/runs")
+    for algorithm, count in counts.items():
+        finished = {(r["dataset"], r["seed"]) for r in results if r["algorithm"] == algorithm and r["steps"] == STEPS}
+        assert len(finished) == int(count), algorithm
