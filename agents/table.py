@@ -243,14 +243,28 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
               "which one batch's max |Q| is too noisy for): on these datasets the task's setting does not hold.", ""]
     lines += [f"- {d}, {label(r)}, seed {r['seed']}: {why}" for d, r, why in diverged if why] or ["- none"]
     checks = notes.get("checks", {})
-    apart = [(a, d, cells[(a, d)]) for d in rows for a in columns
-             if (a, d) in cells and (a, d) in paper and disagrees(cells[(a, d)], paper[(a, d)])]
+    with_results = [(a, d, cells[(a, d)]) for d in rows for a in columns if (a, d) in cells]
+    apart = [(a, d, group) for a, d, group in with_results
+             if (a, d) in paper and disagrees(group, paper[(a, d)])]
+
+    def against_paper(a: str, d: str, group: list[dict]) -> str:
+        ours = _mean_std([final_score(r, 'd4rl') for r in group])
+        return f"{ours} against " + "{:.2f} ± {:.2f}".format(*paper[(a, d)]) if (a, d) in paper else ours
+
     lines += ["", "## Cells apart from the paper", "",
               "Where our mean and the paper's differ by more than both error bars together (D4RL scale), and "
               "what was checked (results/table1_checks.json):", ""]
-    lines += [f"- {d}, {a}: {_mean_std([final_score(r, 'd4rl') for r in group])} against "
-              + "{:.2f} ± {:.2f}. ".format(*paper[(a, d)])
+    lines += [f"- {d}, {a}: {against_paper(a, d, group)}. "
               + checks.get(f"{group[0]['algorithm']}/{d}", "Not checked yet.") for a, d, group in apart] or ["- none"]
+    # A check line also documents a cell within the paper's error bars (a diverging critic, a
+    # swinging curve); listing it keeps no line of results/table1_checks.json out of the table.
+    apart_cells = {(a, d) for a, d, _ in apart}
+    others = [(a, d, group, checks[f"{group[0]['algorithm']}/{d}"]) for a, d, group in with_results
+              if (a, d) not in apart_cells and f"{group[0]['algorithm']}/{d}" in checks]
+    lines += ["", "## Other cells checked", "",
+              "Cells within both error bars of the paper, or without a paper number, whose runs were checked all the "
+              "same (results/table1_checks.json):", ""]
+    lines += [f"- {d}, {a}: {against_paper(a, d, group)}. {check}" for a, d, group, check in others] or ["- none"]
     return "\n".join(lines) + "\n"
 
 

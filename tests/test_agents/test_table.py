@@ -56,6 +56,17 @@ def test_a_cell_apart_from_the_paper_is_listed_with_what_was_checked():
     assert "63.26 ± 4.99. Not checked yet." in unchecked
 
 
+def test_a_check_line_of_a_cell_within_the_error_bars_is_listed_apart():
+    close = [result(s, [10, 93 + s]) for s in range(3)]  # 94.0 +- 0.8 against 95.04 +- 4.48
+    notes = {"checks": {"recoil/hopper-random+expert": "The critics hold."}}
+    md = markdown(close, 20_000, datasets=["hopper-random+expert"], notes=notes)
+    assert "hopper-random+expert" not in md.split("## Cells apart from the paper")[1].split("## Other cells checked")[0]
+    assert ("- hopper-random+expert, recoil (bf16, compiled): 94.0 ± 0.8 against 95.04 ± 4.48. The critics hold."
+            in md.split("## Other cells checked")[1])
+    unchecked = markdown(close, 20_000, datasets=["hopper-random+expert"])
+    assert unchecked.split("## Other cells checked")[1].rstrip().endswith("- none")
+
+
 def test_disagreement_needs_more_than_both_error_bars():
     group = [result(s, [score]) for s, score in enumerate([80.0, 90.0, 100.0])]  # 90 +- 8.2
     assert not disagrees(group, (100.0, 2.0))  # 10 apart < 8.2 + 2.0
