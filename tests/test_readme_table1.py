@@ -14,12 +14,15 @@ STEPS = 100_000
 COLUMN = re.compile(r"`(\w+)` \((\w+)\)")  # "`recoil` (bf16)"
 
 
+def table1_section() -> str:
+    text = (ROOT / "README.md").read_text()
+    return text[text.index("## Table 1"):].split("\n## ")[0]
+
+
 def readme_table() -> tuple[list[tuple[str, str]], list[list[str]]]:
     """The (algorithm, precision) of each method column, and the rows' cells, of the README's
     Table 1 (the first Markdown table of its "## Table 1" section)."""
-    text = (ROOT / "README.md").read_text()
-    section = text[text.index("## Table 1"):].split("\n## ")[0]
-    lines = [line for line in section.splitlines() if line.startswith("| ")]
+    lines = [line for line in table1_section().splitlines() if line.startswith("| ")]
     header = [cell.strip() for cell in lines[0].strip("|").split("|")]
     methods = [COLUMN.fullmatch(cell).groups() for cell in header[1::2]]
     rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in lines[1:]]
@@ -65,9 +68,8 @@ def test_every_number_of_the_readme_table_is_the_result_files():
 
 
 def test_the_readme_counts_the_finished_runs():
-    text = (ROOT / "README.md").read_text()
-    section = text[text.index("## Table 1"):].split("\n## ")[0]
-    counts = dict(re.findall(r"(\w+) (\d+) of 36", section.split("Where we match the paper")[1][:200]))
+    counts = dict(re.findall(r"(\w+) (\d+) of 36", table1_section().split("Where we match the paper")[1][:200]))
+    assert sorted(counts) == ["oril", "rce", "recoil", "smodice"]
     results = load_results(ROOT / "results/runs")
     for algorithm, count in counts.items():
         finished = {(r["dataset"], r["seed"]) for r in results if r["algorithm"] == algorithm and r["steps"] == STEPS}
