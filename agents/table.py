@@ -251,16 +251,19 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
         ours = _mean_std([final_score(r, 'd4rl') for r in group])
         return f"{ours} against " + "{:.2f} ± {:.2f}".format(*paper[(a, d)]) if (a, d) in paper else ours
 
+    def check_key(d: str, group: list[dict]) -> str:
+        return f"{group[0]['algorithm']}/{d}"
+
     lines += ["", "## Cells apart from the paper", "",
               "Where our mean and the paper's differ by more than both error bars together (D4RL scale), and "
               "what was checked (results/table1_checks.json):", ""]
-    lines += [f"- {d}, {a}: {against_paper(a, d, group)}. "
-              + checks.get(f"{group[0]['algorithm']}/{d}", "Not checked yet.") for a, d, group in apart] or ["- none"]
+    lines += [f"- {d}, {a}: {against_paper(a, d, group)}. " + checks.get(check_key(d, group), "Not checked yet.")
+              for a, d, group in apart] or ["- none"]
     # A check line also documents a cell within the paper's error bars (a diverging critic, a
     # swinging curve); listing it keeps no line of results/table1_checks.json out of the table.
     apart_cells = {(a, d) for a, d, _ in apart}
-    others = [(a, d, group, checks[f"{group[0]['algorithm']}/{d}"]) for a, d, group in with_results
-              if (a, d) not in apart_cells and f"{group[0]['algorithm']}/{d}" in checks]
+    others = [(a, d, group, checks[check_key(d, group)]) for a, d, group in with_results
+              if (a, d) not in apart_cells and check_key(d, group) in checks]
     lines += ["", "## Other cells checked", "",
               "Cells within both error bars of the paper, or without a paper number, whose runs were checked all the "
               "same (results/table1_checks.json):", ""]

@@ -5,9 +5,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import numpy as np
-
-from agents.table import final_score, load_results, paper_scores
+from agents.table import _mean_std, final_score, load_results, paper_scores
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 100_000
@@ -35,8 +33,7 @@ def expected(results: list[dict], paper: tuple[float, float] | None) -> tuple[st
     bracket = f" [{paper[0]:.2f} ± {paper[1]:.2f}]" if paper else ""
     if not by_seed:
         return ("-" + bracket if paper else ""), ""
-    scores = list(by_seed.values())
-    summary = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}"
+    summary = _mean_std(list(by_seed.values()))
     if len(by_seed) < 3:
         summary += f" (seed{'s' if len(by_seed) > 1 else ''} {', '.join(str(s) for s in sorted(by_seed))})"
     seeds = ", ".join(f"{by_seed[s]:.1f}" if s in by_seed else "-" for s in range(3))
