@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -120,13 +121,43 @@ def disagrees(group: list[dict], paper: tuple[float, float]) -> bool:
     return abs(float(np.mean(finals)) - paper[0]) > float(np.std(finals)) + paper[1]
 
 
+FINDINGS = "table1_findings.md"
+RESULTS_FINDINGS = f"results/{FINDINGS}"
+_SECTION = re.compile(r"^## (\S+)$", re.MULTILINE)
+
+
+def read_findings(path: Path) -> dict[str, str]:
+    """{"<algorithm>/<dataset>": text} from a findings file: one ``## <algorithm>/<dataset>``
+    section per cell, whose text (Markdown, any number of lines) says what its runs show and
+    what was checked. A heading that is not one name, or one named twice, is an error."""
+    text = path.read_text()
+    headings = [line for line in text.splitlines() if line.startswith("## ")]
+    named = _SECTION.findall(text)
+    if len(named) != len(headings):
+        bad = next(h for h in headings if not _SECTION.fullmatch(h))
+        raise ValueError(f"{path}: heading {bad!r} is not '## <algorithm>/<dataset>'; fix the heading")
+    repeated = sorted({key for key in named if named.count(key) > 1})
+    if repeated:
+        raise ValueError(f"{path}: sections named twice: {', '.join(repeated)}; merge them into one")
+    bodies = _SECTION.split(text)[1:]
+    findings = {key: body.strip() for key, body in zip(bodies[::2], bodies[1::2])}
+    empty = [key for key, body in findings.items() if not body]
+    if empty:
+        raise ValueError(f"{path}: empty sections: {', '.join(empty)}; write the finding or drop the heading")
+    return findings
+
+
 def read_notes(path: Path | None) -> dict:
-    """``{"checks": {"<algorithm>/<dataset>": "what was checked"}, "costs": run_cost.json}``
-    from the files beside the results, where they exist."""
+    """``{"checks": read_findings(table1_findings.md), "costs": run_cost.json}`` from the files
+    beside the results, where they exist."""
     if path is None:
         return {}
-    files = {"checks": path / "table1_checks.json", "costs": path / "run_cost.json"}
-    return {key: json.loads(f.read_text()) for key, f in files.items() if f.exists()}
+    notes = {}
+    if (path / FINDINGS).exists():
+        notes["checks"] = read_findings(path / FINDINGS)
+    if (path / "run_cost.json").exists():
+        notes["costs"] = json.loads((path / "run_cost.json").read_text())
+    return notes
 
 
 def _mean_std(values: list[float], digits: int = 1) -> str:
@@ -158,8 +189,8 @@ def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datase
 
 def markdown(results: list[dict], steps: int, algorithms: list[str] | None = None,
              datasets: list[str] | None = None, command: str | None = None, notes: dict | None = None) -> str:
-    """The results file. ``notes`` (``read_notes``): the one line on what was checked per cell
-    that disagrees with the paper, and ``benchmarks/run_cost.py``'s projected costs."""
+    """The results file. ``notes`` (``read_notes``): what each cell's runs show and what was
+    checked, and ``benchmarks/run_cost.py``'s projected costs."""
     notes = notes or {}
     cells, columns, rows, paper = _cells(results, steps, algorithms, datasets)
     _, source = paper_scores()
@@ -254,20 +285,26 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
     def check_key(d: str, group: list[dict]) -> str:
         return f"{group[0]['algorithm']}/{d}"
 
+    def finding(heading: str, text: str) -> list[str]:
+        # the finding's own lines, indented, continue the bullet in Markdown
+        return [f"- {heading}"] + [f"  {line}" if line else "" for line in text.splitlines()]
+
     lines += ["", "## Cells apart from the paper", "",
               "Where our mean and the paper's differ by more than both error bars together (D4RL scale), and "
-              "what was checked (results/table1_checks.json):", ""]
-    lines += [f"- {d}, {a}: {against_paper(a, d, group)}. " + checks.get(check_key(d, group), "Not checked yet.")
-              for a, d, group in apart] or ["- none"]
-    # A check line also documents a cell within the paper's error bars (a diverging critic, a
-    # swinging curve); listing it keeps no line of results/table1_checks.json out of the table.
+              f"what was checked ({RESULTS_FINDINGS}):", ""]
+    lines += [line for a, d, group in apart
+              for line in finding(f"{d}, {a}: {against_paper(a, d, group)}.",
+                                  checks.get(check_key(d, group), "Not checked yet."))] or ["- none"]
+    # A finding also documents a cell within the paper's error bars (a diverging critic, a
+    # swinging curve); listing it keeps no section of the findings out of the table.
     apart_cells = {(a, d) for a, d, _ in apart}
     others = [(a, d, group, checks[check_key(d, group)]) for a, d, group in with_results
               if (a, d) not in apart_cells and check_key(d, group) in checks]
     lines += ["", "## Other cells checked", "",
               "Cells within both error bars of the paper, or without a paper number, whose runs were checked all the "
-              "same (results/table1_checks.json):", ""]
-    lines += [f"- {d}, {a}: {against_paper(a, d, group)}. {check}" for a, d, group, check in others] or ["- none"]
+              f"same ({RESULTS_FINDINGS}):", ""]
+    lines += [line for a, d, group, check in others
+              for line in finding(f"{d}, {a}: {against_paper(a, d, group)}.", check)] or ["- none"]
     return "\n".join(lines) + "\n"
 
 

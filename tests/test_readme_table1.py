@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from agents.table import _mean_std, final_score, load_results, paper_scores
+from agents.table import FINDINGS, _mean_std, final_score, load_results, paper_scores, read_findings
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 100_000
@@ -71,3 +71,18 @@ def test_the_readme_counts_the_finished_runs():
     for algorithm, count in counts.items():
         finished = {(r["dataset"], r["seed"]) for r in results if r["algorithm"] == algorithm and r["steps"] == STEPS}
         assert len(finished) == int(count), algorithm
+
+
+def test_every_finished_cell_has_a_finding_and_every_finding_a_cell():
+    """A Table 1 method's cell whose three seeds have finished has its section in
+    results/table1_findings.md (what `imitate-sweep table` prints under the cell), and no
+    section names a cell without results."""
+    seeds: dict[str, set[int]] = {}
+    for r in load_results(ROOT / "results/runs"):
+        if r["steps"] == STEPS:
+            seeds.setdefault(f"{r['algorithm']}/{r.get('dataset_key', r['dataset'])}", set()).add(r["seed"])
+    methods = {algorithm for algorithm, _ in readme_table()[0]}
+    finished = {key for key, found in seeds.items() if key.split("/")[0] in methods and len(found) == 3}
+    findings = read_findings(ROOT / "results" / FINDINGS)
+    assert sorted(finished - set(findings)) == []
+    assert sorted(set(findings) - set(seeds)) == []

@@ -1,9 +1,11 @@
 """The Table 1 writer's protocol rules, on synthetic result records (no training)."""
 from __future__ import annotations
 
+import re
+
 import pytest
 
-from agents.table import budget, critic_divergence, disagrees, markdown, still_rising
+from agents.table import budget, critic_divergence, disagrees, markdown, read_findings, read_notes, still_rising
 
 
 def result(seed: int, curve: list[float], wall: float = 3600.0, resumed: int | None = None,
@@ -47,24 +49,46 @@ def test_a_cell_apart_from_the_paper_is_listed_with_what_was_checked():
     # the paper's recoil on hopper-medium+expert: 63.26 +- 4.99
     apart = [result(s, [10, 90 + s], dataset="hopper-medium+expert") for s in range(3)]
     close = [result(s, [10, 93 + s]) for s in range(3)]  # 94.0 +- 0.8 against 95.04 +- 4.48
-    notes = {"checks": {"recoil/hopper-medium+expert": "Checked the data."}}
+    notes = {"checks": {"recoil/hopper-medium+expert": "Checked the data\n(over two lines).\n\nA second paragraph."}}
     md = markdown(apart + close, 20_000, datasets=["hopper-random+expert", "hopper-medium+expert"], notes=notes)
     section = md.split("## Cells apart from the paper")[1]
-    assert "- hopper-medium+expert, recoil (bf16, compiled): 91.0 ± 0.8 against 63.26 ± 4.99. Checked the data." in section
+    assert ("- hopper-medium+expert, recoil (bf16, compiled): 91.0 ± 0.8 against 63.26 ± 4.99.\n"
+            "  Checked the data\n  (over two lines).\n\n  A second paragraph.\n") in section
     assert "hopper-random+expert" not in section
     unchecked = markdown(apart, 20_000, datasets=["hopper-medium+expert"])
-    assert "63.26 ± 4.99. Not checked yet." in unchecked
+    assert "63.26 ± 4.99.\n  Not checked yet." in unchecked
 
 
-def test_a_check_line_of_a_cell_within_the_error_bars_is_listed_apart():
+def test_a_finding_on_a_cell_within_the_error_bars_is_listed_apart():
     close = [result(s, [10, 93 + s]) for s in range(3)]  # 94.0 +- 0.8 against 95.04 +- 4.48
     notes = {"checks": {"recoil/hopper-random+expert": "The critics hold."}}
     md = markdown(close, 20_000, datasets=["hopper-random+expert"], notes=notes)
     assert "hopper-random+expert" not in md.split("## Cells apart from the paper")[1].split("## Other cells checked")[0]
-    assert ("- hopper-random+expert, recoil (bf16, compiled): 94.0 ± 0.8 against 95.04 ± 4.48. The critics hold."
+    assert ("- hopper-random+expert, recoil (bf16, compiled): 94.0 ± 0.8 against 95.04 ± 4.48.\n  The critics hold."
             in md.split("## Other cells checked")[1])
     unchecked = markdown(close, 20_000, datasets=["hopper-random+expert"])
     assert unchecked.split("## Other cells checked")[1].rstrip().endswith("- none")
+
+
+def test_findings_are_read_one_section_per_cell(tmp_path):
+    (tmp_path / "table1_findings.md").write_text(
+        "# Findings\n\nIntro, not a cell.\n\n## recoil/hopper-random+expert\n\nThe critics\nhold.\n\n"
+        "## rce/ant-medium+expert\nStill rising.\n")
+    assert read_notes(tmp_path) == {"checks": {"recoil/hopper-random+expert": "The critics\nhold.",
+                                               "rce/ant-medium+expert": "Still rising."}}
+    assert read_notes(tmp_path / "nothing here") == {}
+
+
+@pytest.mark.parametrize("text, message", [
+    ("## recoil/hopper-random+expert\nA.\n## recoil/hopper-random+expert\nB.\n", "named twice: recoil/hopper-random+expert"),
+    ("## recoil on hopper\nA.\n", "'## recoil on hopper' is not '## <algorithm>/<dataset>'"),
+    ("## recoil/hopper-random+expert\n\n## rce/ant-medium+expert\nB.\n", "empty sections: recoil/hopper-random+expert"),
+])
+def test_a_malformed_findings_file_is_refused_with_the_fix(tmp_path, text, message):
+    path = tmp_path / "table1_findings.md"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        read_findings(path)
 
 
 def test_disagreement_needs_more_than_both_error_bars():
