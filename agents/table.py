@@ -10,6 +10,7 @@ import json
 import math
 import re
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -102,15 +103,23 @@ def critic_divergence(result: dict) -> str | None:
     return None
 
 
-def budget(results: list[dict], steps: int) -> list[tuple[str, int, float]]:
-    """Per algorithm: runs at ``steps`` that did not resume, and their median wall time per run
-    in core-hours (one run holds one core)."""
+class RunCost(NamedTuple):
+    algorithm: str  # the table's column label
+    runs: int  # runs timed: those at the step count that did not resume
+    core_hours: float  # their median wall time per run (one run holds one core)
+    fastest_s: float
+    slowest_s: float
+
+
+def budget(results: list[dict], steps: int) -> list[RunCost]:
+    """Per algorithm, the wall time of its runs at ``steps`` that did not resume (a resumed
+    run's time covers only its last part)."""
     rows = []
     for algorithm in sorted({label(r) for r in results}):
         walls = [r["wall_time_s"] for r in results if label(r) == algorithm and r["steps"] == steps
                  and not r.get("resumed_from_step") and r.get("wall_time_s")]
         if walls:
-            rows.append((algorithm, len(walls), float(np.median(walls)) / 3600))
+            rows.append(RunCost(algorithm, len(walls), float(np.median(walls)) / 3600, min(walls), max(walls)))
     return rows
 
 
@@ -236,14 +245,17 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
                          f"| {_mean_std([last_three(r, 'd4rl') for r in group])} "
                          f"| {_mean_std([last_three(r, 'ours') for r in group])} | {p} |")
     lines += ["", "## Budget", "",
-              "Median wall time of a run that did not resume, on the machine that made it (see each JSON's "
-              "`host`), and what the 36 runs of a method (12 cells x 3 seeds) cost at that rate.", "",
-              "| algorithm | runs timed | core-hours per run | core-hours for 36 runs |", "|---|---|---|---|"]
+              "Wall time of the runs that did not resume (a resumed run's covers only its last part), on the "
+              "machine that made each (see each JSON's `host`): the median, the fastest and the slowest, and what "
+              "the 36 runs of a method (12 cells x 3 seeds) cost at the median.", "",
+              "| algorithm | runs timed | core-hours per run | fastest, slowest (s) | core-hours for 36 runs |",
+              "|---|---|---|---|---|"]
     timed = budget(used, steps)
-    lines += [f"| {a} | {n} | {hours:.2f} | {36 * hours:.0f} |" for a, n, hours in timed]
+    lines += [f"| {t.algorithm} | {t.runs} | {t.core_hours:.2f} | {t.fastest_s:.0f}, {t.slowest_s:.0f} "
+              f"| {36 * t.core_hours:.0f} |" for t in timed]
     costs = notes.get("costs")
     if costs and costs["steps"] == steps:
-        timed_algorithms = {next(r["algorithm"] for r in used if label(r) == a) for a, _, _ in timed}
+        timed_algorithms = {next(r["algorithm"] for r in used if label(r) == t.algorithm) for t in timed}
         projected = {a: s for a, s in costs["summary"].items() if a not in timed_algorithms}
         if projected:
             lines += ["", "Projected for the methods without a timed run (`benchmarks/run_cost.py`, results/run_cost.json): "

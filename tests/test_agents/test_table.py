@@ -32,7 +32,9 @@ def test_a_flat_or_noisy_cell_is_not_extended(last):
 
 def test_budget_times_only_runs_that_did_not_resume():
     runs = [result(0, [1, 2], wall=1800), result(1, [1, 2], wall=3600), result(2, [1, 2], wall=60, resumed=10_000)]
-    assert budget(runs, 20_000) == [("recoil (bf16, compiled)", 2, pytest.approx(0.75))]
+    assert budget(runs, 20_000) == [("recoil (bf16, compiled)", 2, pytest.approx(0.75), 1800, 3600)]
+    md = markdown(runs, 20_000, datasets=["hopper-random+expert"])
+    assert "| recoil (bf16, compiled) | 2 | 0.75 | 1800, 3600 | 27 |" in md.split("## Budget")[1]
 
 
 def test_the_table_lists_the_extensions_and_pairs_the_paper_with_our_label():
