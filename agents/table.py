@@ -138,7 +138,8 @@ _SECTION = re.compile(r"^## (\S+)$", re.MULTILINE)
 def read_findings(path: Path) -> dict[str, str]:
     """{"<algorithm>/<dataset>": text} from a findings file: one ``## <algorithm>/<dataset>``
     section per cell, whose text (Markdown, any number of lines) says what its runs show and
-    what was checked. A heading that is not one name, or one named twice, is an error."""
+    what was checked. A heading that is not one name, a name given twice and an empty section
+    are errors."""
     text = path.read_text()
     headings = [line for line in text.splitlines() if line.startswith("## ")]
     named = _SECTION.findall(text)
