@@ -33,6 +33,17 @@ def load_results(root: Path) -> list[dict]:
     return [json.loads(path.read_text()) for path in sorted(Path(root).glob("*/*/*.json"))]
 
 
+def cell_dataset(result: dict) -> str:
+    """The Table 1 row of a result: its dataset, or the dataset under its own setting (a sweep's
+    ``dataset_key``), which a result made before that key existed lacks."""
+    return result.get("dataset_key", result["dataset"])
+
+
+def finding_key(result: dict) -> str:
+    """The section of the findings file (``read_findings``) on a result's cell."""
+    return f"{result['algorithm']}/{cell_dataset(result)}"
+
+
 def label(result: dict) -> str:
     """The table's column for a result: the algorithm, with its precision when not the default."""
     extra = [result["precision"]] if result["precision"] != "fp32" else []
@@ -141,16 +152,16 @@ def read_findings(path: Path) -> dict[str, str]:
     what was checked. A heading that is not one name, a name given twice and an empty section
     are errors."""
     text = path.read_text()
+    parts = _SECTION.split(text)  # [preamble, name, body, name, body, ...]
+    named = parts[1::2]
     headings = [line for line in text.splitlines() if line.startswith("## ")]
-    named = _SECTION.findall(text)
     if len(named) != len(headings):
         bad = next(h for h in headings if not _SECTION.fullmatch(h))
         raise ValueError(f"{path}: heading {bad!r} is not '## <algorithm>/<dataset>'; fix the heading")
     repeated = sorted({key for key in named if named.count(key) > 1})
     if repeated:
         raise ValueError(f"{path}: sections named twice: {', '.join(repeated)}; merge them into one")
-    bodies = _SECTION.split(text)[1:]
-    findings = {key: body.strip() for key, body in zip(bodies[::2], bodies[1::2])}
+    findings = {key: body.strip() for key, body in zip(named, parts[2::2])}
     empty = [key for key, body in findings.items() if not body]
     if empty:
         raise ValueError(f"{path}: empty sections: {', '.join(empty)}; write the finding or drop the heading")
@@ -179,7 +190,7 @@ def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datase
     paper_by_algorithm, _ = paper_scores()
     cells: dict[tuple[str, str], list[dict]] = {}
     for result in sorted(results, key=lambda r: r["seed"]):
-        cells.setdefault((label(result), result.get("dataset_key", result["dataset"])), []).append(result)
+        cells.setdefault((label(result), cell_dataset(result)), []).append(result)
     # A column is a label ("recoil (bf16, compiled)"); the paper's number goes with its algorithm,
     # and a paper algorithm gets a column of its own only while no result of it exists. Columns
     # follow the paper's order (RCE, ORIL, SMODICE, ReCOIL), other algorithms after them.
@@ -295,9 +306,6 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
         ours = _mean_std([final_score(r, 'd4rl') for r in group])
         return f"{ours} against " + "{:.2f} ± {:.2f}".format(*paper[(a, d)]) if (a, d) in paper else ours
 
-    def check_key(d: str, group: list[dict]) -> str:
-        return f"{group[0]['algorithm']}/{d}"
-
     def finding(heading: str, text: str) -> list[str]:
         # the finding's own lines, indented, continue the bullet in Markdown
         return [f"- {heading}"] + [f"  {line}" if line else "" for line in text.splitlines()]
@@ -307,12 +315,12 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
               f"what was checked ({RESULTS_FINDINGS}):", ""]
     lines += [line for a, d, group in apart
               for line in finding(f"{d}, {a}: {against_paper(a, d, group)}.",
-                                  checks.get(check_key(d, group), "Not checked yet."))] or ["- none"]
+                                  checks.get(finding_key(group[0]), "Not checked yet."))] or ["- none"]
     # A finding also documents a cell within the paper's error bars (a diverging critic, a
     # swinging curve); listing it keeps no section of the findings out of the table.
     apart_cells = {(a, d) for a, d, _ in apart}
-    others = [(a, d, group, checks[check_key(d, group)]) for a, d, group in with_results
-              if (a, d) not in apart_cells and check_key(d, group) in checks]
+    others = [(a, d, group, checks[finding_key(group[0])]) for a, d, group in with_results
+              if (a, d) not in apart_cells and finding_key(group[0]) in checks]
     lines += ["", "## Other cells checked", "",
               "Cells within both error bars of the paper, or without a paper number, whose runs were checked all the "
               f"same ({RESULTS_FINDINGS}):", ""]

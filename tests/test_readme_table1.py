@@ -5,7 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from agents.table import FINDINGS, _mean_std, final_score, load_results, paper_scores, read_findings
+from agents.table import (FINDINGS, _mean_std, cell_dataset, final_score, finding_key, load_results, paper_scores,
+                          read_findings)
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 100_000
@@ -53,7 +54,7 @@ def test_every_number_of_the_readme_table_is_the_result_files():
         pool = superseded if is_superseded else current
         for column, (algorithm, precision) in enumerate(methods):
             results = [r for r in pool if r["algorithm"] == algorithm and r["precision"] == precision
-                       and r["steps"] == STEPS and r.get("dataset_key", r["dataset"]) == dataset]
+                       and r["steps"] == STEPS and cell_dataset(r) == dataset]
             cells = row[1 + 2 * column: 3 + 2 * column]
             if is_superseded and not results:
                 want = ("", "")
@@ -80,7 +81,7 @@ def test_every_finished_cell_has_a_finding_and_every_finding_a_cell():
     seeds: dict[str, set[int]] = {}
     for r in load_results(ROOT / "results/runs"):
         if r["steps"] == STEPS:
-            seeds.setdefault(f"{r['algorithm']}/{r.get('dataset_key', r['dataset'])}", set()).add(r["seed"])
+            seeds.setdefault(finding_key(r), set()).add(r["seed"])
     methods = {algorithm for algorithm, _ in readme_table()[0]}
     finished = {key for key, found in seeds.items() if key.split("/")[0] in methods and len(found) == 3}
     findings = read_findings(ROOT / "results" / FINDINGS)
