@@ -142,7 +142,6 @@ def disagrees(group: list[dict], paper: tuple[float, float]) -> bool:
 
 
 FINDINGS = "table1_findings.md"
-RESULTS_FINDINGS = f"results/{FINDINGS}"
 _SECTION = re.compile(r"^## (\S+)$", re.MULTILINE)
 
 
@@ -169,13 +168,14 @@ def read_findings(path: Path) -> dict[str, str]:
 
 
 def read_notes(path: Path | None) -> dict:
-    """``{"checks": read_findings(table1_findings.md), "costs": run_cost.json}`` from the files
-    beside the results, where they exist."""
+    """``{"checks": read_findings(table1_findings.md), "checks_file": its path, "costs":
+    run_cost.json}`` from the files beside the results, where they exist."""
     if path is None:
         return {}
     notes = {}
     if (path / FINDINGS).exists():
         notes["checks"] = read_findings(path / FINDINGS)
+        notes["checks_file"] = str(path / FINDINGS)
     if (path / "run_cost.json").exists():
         notes["costs"] = json.loads((path / "run_cost.json").read_text())
     return notes
@@ -298,6 +298,7 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
               "which one batch's max |Q| is too noisy for): on these datasets the task's setting does not hold.", ""]
     lines += [f"- {d}, {label(r)}, seed {r['seed']}: {why}" for d, r, why in diverged if why] or ["- none"]
     checks = notes.get("checks", {})
+    checks_file = notes.get("checks_file", FINDINGS)
     with_results = [(a, d, cells[(a, d)]) for d in rows for a in columns if (a, d) in cells]
     apart = [(a, d, group) for a, d, group in with_results
              if (a, d) in paper and disagrees(group, paper[(a, d)])]
@@ -312,7 +313,7 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
 
     lines += ["", "## Cells apart from the paper", "",
               "Where our mean and the paper's differ by more than both error bars together (D4RL scale), and "
-              f"what was checked ({RESULTS_FINDINGS}):", ""]
+              f"what was checked ({checks_file}):", ""]
     lines += [line for a, d, group in apart
               for line in finding(f"{d}, {a}: {against_paper(a, d, group)}.",
                                   checks.get(finding_key(group[0]), "Not checked yet."))] or ["- none"]
@@ -323,7 +324,7 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
               if (a, d) not in apart_cells and finding_key(group[0]) in checks]
     lines += ["", "## Other cells checked", "",
               "Cells within both error bars of the paper, or without a paper number, whose runs were checked all the "
-              f"same ({RESULTS_FINDINGS}):", ""]
+              f"same ({checks_file}):", ""]
     lines += [line for a, d, group, check in others
               for line in finding(f"{d}, {a}: {against_paper(a, d, group)}.", check)] or ["- none"]
     return "\n".join(lines) + "\n"

@@ -76,9 +76,14 @@ def test_findings_are_read_one_section_per_cell(tmp_path):
     (tmp_path / "table1_findings.md").write_text(
         "# Findings\n\nIntro, not a cell.\n\n## recoil/hopper-random+expert\n\nThe critics\nhold.\n\n"
         "## rce/ant-medium+expert\nStill rising.\n")
-    assert read_notes(tmp_path) == {"checks": {"recoil/hopper-random+expert": "The critics\nhold.",
-                                               "rce/ant-medium+expert": "Still rising."}}
+    notes = read_notes(tmp_path)
+    assert notes == {"checks": {"recoil/hopper-random+expert": "The critics\nhold.",
+                                "rce/ant-medium+expert": "Still rising."},
+                     "checks_file": str(tmp_path / "table1_findings.md")}
     assert read_notes(tmp_path / "nothing here") == {}
+    # the table names the file its findings came from
+    md = markdown([result(s, [10, 93 + s]) for s in range(3)], 20_000, datasets=["hopper-random+expert"], notes=notes)
+    assert f"checked all the same ({tmp_path / 'table1_findings.md'}):" in md
 
 
 @pytest.mark.parametrize("text, message", [
