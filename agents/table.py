@@ -19,6 +19,8 @@ from imitate_data import atomic_file, list_datasets
 
 PAPER_TABLE = Path(__file__).with_name("paper_table1.json")
 SCALES = {"d4rl": "d4rl_normalized_score", "ours": "normalized_score"}
+# The protocol's reference rows run at one length: the 300k rule is for the Table 1 methods.
+REFERENCE_ROWS = ("bc", "ivlearn")
 
 
 def paper_scores() -> tuple[dict[tuple[str, str], tuple[float, float]], str]:
@@ -287,9 +289,11 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
                 anchor = costs["anchors"][command]
                 lines.append(f"- {', '.join(algorithms)}: `{command}` (anchor {anchor['algorithm']} on "
                              f"{anchor['task']}, {anchor['wall_s'] / 3600:.2f} core-hours per run)")
-    rising = [(a, d) for (a, d), group in sorted(cells.items()) if a in columns and d in rows and still_rising(group)]
+    rising = [(a, d) for (a, d), group in sorted(cells.items()) if a in columns and d in rows
+              and group[0]["algorithm"] not in REFERENCE_ROWS and still_rising(group)]
     lines += ["", "## Extensions", "",
-              "Cells still rising at the last step by the protocol's rule (run to 300k steps for that method):", ""]
+              "Cells of the Table 1 methods still rising at the last step by the protocol's rule (run to 300k "
+              f"steps for that method; the reference rows, {', '.join(REFERENCE_ROWS)}, run at one length):", ""]
     lines += [f"- {d}, {a}" for a, d in rising] or ["- none"]
     diverged = [(d, r, critic_divergence(r)) for d in rows for a in columns for r in cells.get((a, d), [])]
     lines += ["", "## Critics that diverged", "",

@@ -30,6 +30,14 @@ def test_a_flat_or_noisy_cell_is_not_extended(last):
     assert not still_rising(group)
 
 
+def test_a_rising_reference_row_is_not_extended():
+    # the protocol runs the reference rows (bc, ivlearn) at one length
+    runs = [result(s, [10, 20, 30 + s], algorithm=a) for s in range(3) for a in ("recoil", "ivlearn")]
+    extensions = markdown(runs, 30_000, datasets=["hopper-random+expert"]).split("## Extensions")[1].split("##")[0]
+    assert "- hopper-random+expert, recoil (bf16, compiled)" in extensions
+    assert "ivlearn" not in extensions.split("one length):")[1]
+
+
 def test_budget_times_only_runs_that_did_not_resume():
     runs = [result(0, [1, 2], wall=1800), result(1, [1, 2], wall=3600), result(2, [1, 2], wall=60, resumed=10_000)]
     assert budget(runs, 20_000) == [("recoil (bf16, compiled)", 2, pytest.approx(0.75), 1800, 3600)]
