@@ -84,8 +84,8 @@ D4RL's."""
 def still_rising(group: list[dict]) -> bool:
     """The protocol's rule for a 300k extension: the seeds' mean at the last periodic evaluation
     exceeds their mean at the one before by more than their std at the last (the same on either
-    scale: both are affine in the return)."""
-    if len(group[0]["evaluations"]) < 2:
+    scale: both are affine in the return). The reference rows run at one length."""
+    if group[0]["algorithm"] in REFERENCE_ROWS or len(group[0]["evaluations"]) < 2:
         return False
     last = [r["evaluations"][-1]["normalized_score"] for r in group]
     before = [r["evaluations"][-2]["normalized_score"] for r in group]
@@ -289,8 +289,7 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
                 anchor = costs["anchors"][command]
                 lines.append(f"- {', '.join(algorithms)}: `{command}` (anchor {anchor['algorithm']} on "
                              f"{anchor['task']}, {anchor['wall_s'] / 3600:.2f} core-hours per run)")
-    rising = [(a, d) for (a, d), group in sorted(cells.items()) if a in columns and d in rows
-              and group[0]["algorithm"] not in REFERENCE_ROWS and still_rising(group)]
+    rising = [(a, d) for (a, d), group in sorted(cells.items()) if a in columns and d in rows and still_rising(group)]
     lines += ["", "## Extensions", "",
               "Cells of the Table 1 methods still rising at the last step by the protocol's rule (run to 300k "
               f"steps for that method; the reference rows, {', '.join(REFERENCE_ROWS)}, run at one length):", ""]
