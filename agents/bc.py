@@ -33,6 +33,10 @@ class BC(Algorithm):
         self.optimizer = adam(self.policy.parameters(), lr=cfg.lr)
         self.batch_sizes = {self.source: cfg.batch_size}
 
+    @classmethod
+    def reads_offline(cls, cfg: BCConfig) -> bool:
+        return cls.source == "offline" or cfg.standardize
+
     def loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Negative log-likelihood of the data's actions (Eq. 44 with d* the data itself)."""
         return weighted_log_likelihood_loss(self.policy, obs, actions, torch.ones(len(obs)))

@@ -71,6 +71,10 @@ class IVLearn(DualV):
         super().__init__(obs_dim, act_dim, cfg, total_steps)
         self.batch_sizes = {"expert": cfg.batch_size, "expert_initial": cfg.batch_size}
 
+    @classmethod
+    def reads_offline(cls, cfg: IVLearnConfig) -> bool:
+        return cfg.standardize  # its batches and d0 are the expert split's
+
     def value_loss(self, expert: dict, initial: torch.Tensor):
         """Eq. 87 with the temperature of Eq. 8 and the positivity-constrained f_p* (Eq. 59):
 

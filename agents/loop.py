@@ -28,7 +28,8 @@ from agents.compile import compile_losses
 from agents.data import TrainingData, prepare
 from agents.options import check_options, check_run_arguments
 from agents.registry import ALGORITHMS
-from imitate_data import Composition, ImitationDataset, atomic_file, atomic_torch_save, episode_returns
+from imitate_data import (Composition, DatasetSizes, ImitationDataset, atomic_file, atomic_torch_save,
+                          episode_returns, list_datasets, parse_dataset_name)
 
 EVAL_SEED_BASE = 10_000
 
@@ -76,6 +77,23 @@ def resolved_config(algorithm: type[Algorithm], composition: Composition, option
     """The config a run of ``algorithm`` on ``composition``'s dataset trains with: the dataclass
     defaults, then the algorithm's defaults for that dataset, then the user's ``options``."""
     return make_config(algorithm, {**algorithm.dataset_defaults(composition.task, composition.name), **options})
+
+
+def expert_split_twins(algorithm: type[Algorithm], dataset: str, options: dict,
+                       sizes: DatasetSizes = DatasetSizes()) -> list[str]:
+    """The other datasets on which a run of ``algorithm`` with ``options`` trains and is evaluated
+    as on ``dataset``, so that one run's result stands for the others': with its config there
+    the algorithm reads the expert split only (``Algorithm.reads_offline``), the datasets' expert
+    splits have one origin (``Composition.expert_split_origin``: a task's compositions, which
+    share its environment and reference scores too), and the config is the same on each."""
+    composition = parse_dataset_name(dataset)
+    config = resolved_config(algorithm, composition, options)
+    if algorithm.reads_offline(config):
+        return []
+    origin = composition.expert_split_origin(sizes)
+    return [name for name in list_datasets() if name != composition.name
+            and parse_dataset_name(name).expert_split_origin(sizes) == origin
+            and resolved_config(algorithm, parse_dataset_name(name), options) == config]
 
 
 def make_config(algorithm: type[Algorithm], options: dict) -> object:

@@ -37,9 +37,9 @@ import torch
 import imitate_data
 from agents.cli import options_of
 from agents import checkpoint as checkpoints
-from agents.loop import Learner, make_config, resolved_config, train
+from agents.loop import Learner, expert_split_twins, make_config, resolved_config, train
 from agents.registry import ALGORITHMS
-from agents.table import write_table
+from agents.table import twin_cells, write_table
 from imitate_data import (DatasetError, DatasetSizes, atomic_write_text, list_datasets, load_dataset,
                           parse_dataset_name)
 
@@ -268,6 +268,35 @@ def execute(run: Run) -> dict:
             "finished": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
 
 
+def unfinished(runs: list[Run]) -> tuple[list[Run], list[tuple[Run, Run]]]:
+    """The runs left to train, and (run, twin) for the runs that need not train: a twin
+    (``agents.loop.expert_split_twins``: the same run on a dataset whose data it sees alike)
+    has a result with its settings, or comes before it in ``runs``. The table shows a twin's
+    runs in the rows of the runs it stands for."""
+    todo, twinned = [], []
+    for run in runs:
+        if run.result_path.exists():
+            continue
+        twins = [dataclasses.replace(run, dataset=dataset)
+                 for dataset in expert_split_twins(ALGORITHMS[run.algorithm], run.dataset, run.options, run.sizes)]
+        twin = (next((t for t in twins if t.result_path.exists() and conflict(t) is None), None)
+                or next((t for t in todo if t in twins), None))
+        if twin is None:
+            todo.append(run)
+        else:
+            twinned.append((run, twin))
+    return todo, twinned
+
+
+def _skipped(runs: list[Run], todo: list[Run], twinned: list[tuple[Run, Run]]) -> None:
+    finished = len(runs) - len(todo) - len(twinned)
+    if finished:
+        print(f"{finished} of {len(runs)} runs already finished: skipped")
+    for run, twin in twinned:
+        print(f"{run.label}: skipped, {twin.label} stands for it (it reads the expert split only, which "
+              f"{twin.dataset} shares)")
+
+
 def _summary(result: dict) -> str:
     final = result["final_evaluation"] or result["last_evaluation"]
     which = f"{final['episodes']} episodes" if "episodes" in final else "last evaluation"
@@ -291,12 +320,11 @@ def run_sweep(runs: list[Run], *, address: str | None = None, max_retries: int =
     from tqdm import tqdm
 
     ray = _import_ray()
-    todo = [run for run in runs if not run.result_path.exists()]
     problems = [p for p in map(conflict, runs) if p]
     if problems:
         raise ValueError(problems[0] + (f" ({len(problems) - 1} more such runs)" if len(problems) > 1 else ""))
-    if len(todo) < len(runs):
-        print(f"{len(runs) - len(todo)} of {len(runs)} runs already finished: skipped")
+    todo, twinned = unfinished(runs)
+    _skipped(runs, todo, twinned)
     if not todo:
         return [], []
     if not ray.is_initialized():
@@ -332,7 +360,8 @@ def run_sweep(runs: list[Run], *, address: str | None = None, max_retries: int =
 def run_in_process(runs: list[Run]) -> list[Run]:
     """The same runs one after another in this process, without Ray (benchmarks/bench_sweep.py's
     reference; also a way to debug one run)."""
-    todo = [run for run in runs if not run.result_path.exists()]
+    todo, twinned = unfinished(runs)
+    _skipped(runs, todo, twinned)
     for run in todo:
         write_json(execute(run), run.result_path)
     return todo
@@ -352,10 +381,16 @@ def _stems(root: Path, depth_glob: str) -> set[tuple[str, str, str]]:
 def run_states(results_root: Path, runs_root: Path, algorithms: list[str] | None = None,
                datasets: list[str] | None = None, stems: list[str] | None = None
                ) -> list[tuple[str, str, str, str]]:
-    """(state, algorithm, dataset key, stem) over the grid: done (a result), running (a checkpoint
-    but no result: in progress, or interrupted and resumed by the next ``run``) or missing. An
-    axis left None is filled with what exists on disk (datasets: the twelve as well)."""
+    """(state, algorithm, dataset key, stem) over the grid: done (a result), twin (no result of its
+    own: a twin's result stands for it, see ``unfinished``), running (a checkpoint but no result:
+    in progress, or interrupted and resumed by the next ``run``) or missing. An axis left None is
+    filled with what exists on disk (datasets: the twelve as well)."""
     done = _stems(results_root, "*/*/*.json")
+    twinned = set()
+    for a, d, s in done:
+        result = _read_json(Path(results_root) / a / d / f"{s}.json")
+        if result and a in ALGORITHMS:
+            twinned |= {(a, twin, s) for twin in twin_cells(result)}
     started = {(a, d, s) for a, d, s in _stems(runs_root, "*/*/*") if (Path(runs_root) / a / d / s / "checkpoint.pt").exists()}
     found = done | started
     algorithms = algorithms or sorted({a for a, _, _ in found})
@@ -367,7 +402,8 @@ def run_states(results_root: Path, runs_root: Path, algorithms: list[str] | None
         for dataset in datasets:
             for stem in stems:
                 key = (algorithm, dataset, stem)
-                states.append(("done" if key in done else "running" if key in started else "missing", *key))
+                states.append(("done" if key in done else "twin" if key in twinned else "running" if key in started
+                               else "missing", *key))
     return states
 
 
@@ -499,8 +535,8 @@ def main(argv: list[str] | None = None) -> int:
                 return 0
             for state in states:
                 print(_status_line(*state, args.results, args.runs))
-            counts = {s: sum(1 for st in states if st[0] == s) for s in ("done", "running", "missing")}
-            print(", ".join(f"{n} {s}" for s, n in counts.items()))
+            counts = {s: sum(1 for st in states if st[0] == s) for s in ("done", "twin", "running", "missing")}
+            print(", ".join(f"{n} {s}" for s, n in counts.items() if n or s != "twin"))
             return 0
         md, png = write_table(args.results, args.out, steps=args.steps, algorithms=args.algorithms,
                               datasets=args.datasets)

@@ -14,8 +14,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from agents.loop import expert_split_twins
 from agents.recoil import ReCOIL, critic_diverged, critic_warmup
-from imitate_data import atomic_file, list_datasets
+from agents.registry import ALGORITHMS
+from imitate_data import DatasetSizes, atomic_file, list_datasets
 
 PAPER_TABLE = Path(__file__).with_name("paper_table1.json")
 SCALES = {"d4rl": "d4rl_normalized_score", "ours": "normalized_score"}
@@ -39,6 +41,14 @@ def cell_dataset(result: dict) -> str:
     """The Table 1 row of a result: its dataset, or the dataset under its own setting (a sweep's
     ``dataset_key``), which a result made before that key existed lacks."""
     return result.get("dataset_key", result["dataset"])
+
+
+def twin_cells(result: dict) -> list[str]:
+    """The rows whose runs ``result``'s run stands for (``agents.loop.expert_split_twins``): a
+    task's other compositions, for a run that reads the expert split only."""
+    sizes = DatasetSizes(**result["sizes"]) if result.get("sizes") else DatasetSizes()
+    twins = expert_split_twins(ALGORITHMS[result["algorithm"]], result["dataset"], result.get("options", {}), sizes)
+    return [twin if sizes.is_canonical else f"{twin}@{sizes.namespace}" for twin in twins]
 
 
 def finding_key(result: dict) -> str:
@@ -122,6 +132,7 @@ class RunCost(NamedTuple):
     core_hours: float  # their median wall time per run (one run holds one core)
     fastest_s: float
     slowest_s: float
+    table_runs: int  # the runs that fill its 12 rows x 3 seeds (fewer where twins share runs)
 
 
 def budget(results: list[dict], steps: int) -> list[RunCost]:
@@ -132,7 +143,11 @@ def budget(results: list[dict], steps: int) -> list[RunCost]:
         walls = [r["wall_time_s"] for r in results if label(r) == algorithm and r["steps"] == steps
                  and not r.get("resumed_from_step") and r.get("wall_time_s")]
         if walls:
-            rows.append(RunCost(algorithm, len(walls), float(np.median(walls)) / 3600, min(walls), max(walls)))
+            example = next(r for r in results if label(r) == algorithm)
+            twins = {frozenset([dataset, *twin_cells(example | {"dataset": dataset, "sizes": None})])
+                     for dataset in list_datasets()}
+            rows.append(RunCost(algorithm, len(walls), float(np.median(walls)) / 3600, min(walls), max(walls),
+                                3 * len(twins)))
     return rows
 
 
@@ -193,6 +208,13 @@ def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datase
     cells: dict[tuple[str, str], list[dict]] = {}
     for result in sorted(results, key=lambda r: r["seed"]):
         cells.setdefault((label(result), cell_dataset(result)), []).append(result)
+    # A cell without runs of its own shows those of a twin dataset (the first in the table's order).
+    shared: dict[tuple[str, str], str] = {}
+    own = sorted(cells, key=lambda key: (list_datasets() + [key[1]]).index(key[1]))
+    for column, dataset in own:
+        for twin in twin_cells(cells[(column, dataset)][0]):
+            if (column, twin) not in cells:
+                cells[(column, twin)], shared[(column, twin)] = cells[(column, dataset)], dataset
     # A column is a label ("recoil (bf16, compiled)"); the paper's number goes with its algorithm,
     # and a paper algorithm gets a column of its own only while no result of it exists. Columns
     # follow the paper's order (RCE, ORIL, SMODICE, ReCOIL), other algorithms after them.
@@ -207,7 +229,7 @@ def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datase
     columns = algorithms or sorted([a for a in paper_algorithms if a not in with_results] + found,
                                    key=lambda c: (paper_order.get(algorithm_of[c], len(paper_order)), c))
     rows = datasets or list_datasets() + sorted({d for _, d in cells} - set(list_datasets()))
-    return cells, columns, rows, paper
+    return cells, columns, rows, paper, shared
 
 
 def markdown(results: list[dict], steps: int, algorithms: list[str] | None = None,
@@ -215,11 +237,15 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
     """The results file. ``notes`` (``read_notes``): what each cell's runs show and what was
     checked, and ``benchmarks/run_cost.py``'s projected costs."""
     notes = notes or {}
-    cells, columns, rows, paper = _cells(results, steps, algorithms, datasets)
+    cells, columns, rows, paper, shared = _cells(results, steps, algorithms, datasets)
     _, source = paper_scores()
-    used = [r for group in cells.values() for r in group]
+    used = [r for key, group in cells.items() if key not in shared for r in group]
     finals = sorted({r["final_episodes"] for r in used})
     protocol = sorted({(r["eval_every"], r["eval_episodes"]) for r in used})
+
+    def of(algorithm: str, dataset: str) -> str:
+        return f", runs of {shared[(algorithm, dataset)]}" if (algorithm, dataset) in shared else ""
+
     lines = [f"# Results at {steps} gradient steps", "", PROTOCOL, ""]
     if command:
         lines += [f"`{command}`", ""]
@@ -231,15 +257,17 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
         f"{', '.join(f'{e} steps over {k} episodes' for e, k in protocol) or '?'}. mean ± std over seeds "
         "(std with ddof 0), n = seeds. [paper]: " + source + " The paper's data are D4RL's; ours are "
         "Gymnasium v5 data from this package's policy zoo, so the comparison is indicative. "
-        "\"missing\": no result yet.", "",
+        "\"missing\": no result yet. \"runs of\" another dataset: the runs of a method that reads the expert split "
+        "only, which a task's datasets share, stand for its runs on the task's other datasets "
+        "(`agents.loop.expert_split_twins`).", "",
         "## Final score, D4RL scale, [paper]", "",
         "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
     for dataset in rows:
         row = []
         for algorithm in columns:
             group = cells.get((algorithm, dataset))
-            text = (f"{_mean_std([final_score(r, 'd4rl') for r in group])} (n={len(group)})" if group
-                    else "missing")
+            text = (f"{_mean_std([final_score(r, 'd4rl') for r in group])} (n={len(group)}{of(algorithm, dataset)})"
+                    if group else "missing")
             if (algorithm, dataset) in paper:
                 text += " [{:.2f} ± {:.2f}]".format(*paper[(algorithm, dataset)])
             row.append(text)
@@ -254,19 +282,20 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
             if not group:
                 continue  # marked missing above
             seeds = ", ".join(f"{final_score(r, 'd4rl'):.1f} (seed {r['seed']})" for r in group)
-            lines.append(f"| {dataset} | {algorithm} | {len(group)} | {_mean_std([final_score(r, 'd4rl') for r in group])} "
+            lines.append(f"| {dataset} | {algorithm} | {len(group)}{of(algorithm, dataset)} | {_mean_std([final_score(r, 'd4rl') for r in group])} "
                          f"| {_mean_std([final_score(r, 'ours') for r in group])} | {seeds} "
                          f"| {_mean_std([last_three(r, 'd4rl') for r in group])} "
                          f"| {_mean_std([last_three(r, 'ours') for r in group])} | {p} |")
     lines += ["", "## Budget", "",
               "Wall time of the runs that did not resume (a resumed run's covers only its last part), on the "
               "machine that made each (see each JSON's `host`): the median, the fastest and the slowest, and what "
-              "the 36 runs of a method (12 cells x 3 seeds) cost at the median.", "",
-              "| algorithm | runs timed | core-hours per run | fastest, slowest (s) | core-hours for 36 runs |",
+              "the runs of a method's 12 cells x 3 seeds cost at the median (36 runs, or fewer where its runs on one "
+              "of a task's datasets stand for the others).", "",
+              "| algorithm | runs timed | core-hours per run | fastest, slowest (s) | core-hours for its table runs |",
               "|---|---|---|---|---|"]
     timed = budget(used, steps)
     lines += [f"| {t.algorithm} | {t.runs} | {t.core_hours:.2f} | {t.fastest_s:.0f}, {t.slowest_s:.0f} "
-              f"| {36 * t.core_hours:.0f} |" for t in timed]
+              f"| {t.table_runs * t.core_hours:.0f} ({t.table_runs} runs) |" for t in timed]
     costs = notes.get("costs")
     if costs and costs["steps"] == steps:
         timed_algorithms = {next(r["algorithm"] for r in used if label(r) == t.algorithm) for t in timed}
@@ -342,7 +371,7 @@ def figure(results: list[dict], steps: int, path: Path, algorithms: list[str] | 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cells, columns, rows, paper = _cells(results, steps, algorithms, datasets)
+    cells, columns, rows, paper, _ = _cells(results, steps, algorithms, datasets)
     colours = {a: plt.get_cmap("tab10")(i % 10) for i, a in enumerate(columns)}
     ncols = min(3, len(rows))
     nrows = math.ceil(len(rows) / ncols)

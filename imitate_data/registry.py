@@ -160,6 +160,13 @@ class Composition:
     def source_ids(self, sizes: DatasetSizes) -> dict[str, str]:
         return {level: source_id(self.task, level, sizes) for level in (self.offline_level, "expert")}
 
+    def expert_split_origin(self, sizes: DatasetSizes) -> str:
+        """Where the expert split comes from: the first ``expert_split_steps`` transitions of the
+        task's expert source (``imitate/hopper/expert-v0[:1000]``), which every composition of a
+        task shares, with the task's environment and reference scores. A learner that reads the
+        expert split only sees the same data on each of them."""
+        return f"{self.source_ids(sizes)['expert']}[:{sizes.expert_split_steps}]"
+
 
 def source_id(task: str, level: str, sizes: DatasetSizes) -> str:
     return f"{sizes.namespace}/{task}/{level}-v{VERSION}"

@@ -67,3 +67,22 @@ def test_a_module_added_to_an_algorithm_is_in_its_checkpoint():
 
     algorithm = WithExtra(11, 3, make_config(BC, {}), 10)
     assert list(algorithm.state_dict()) == ["policy", "optimizer", "extra"]
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+@pytest.mark.parametrize("standardize", [False, True])
+def test_reads_offline_says_whether_a_run_touches_the_offline_mixture(name, standardize):
+    """The answer a run's twins rest on (``agents.loop.expert_split_twins``), against the batches
+    the algorithm asks for in every phase of its updates and the statistics it trains on."""
+    cls = ALGORITHMS[name]
+    if standardize and "standardize" not in cls.Config.__dataclass_fields__:
+        pytest.skip(f"{name} has no standardize option")
+    fields = cls.Config.__dataclass_fields__
+    options = {"standardize": True} if standardize else {}
+    algorithm = trained(name, updates=0, **options, **({"batch_size": 16} if "batch_size" in fields else {}))
+    asked, generator = set(), torch.Generator().manual_seed(0)
+    for _ in range(2):  # both phases where a discriminator pretrains (OPTIONS: one step of it)
+        asked |= set(algorithm.batch_sizes)
+        algorithm.update(synthetic_batch(algorithm.batch_sizes, algorithm.batch_keys, generator))
+    reads = bool(asked & {"offline", "initial"}) or standardize
+    assert cls.reads_offline(algorithm.cfg) is reads

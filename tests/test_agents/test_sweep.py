@@ -18,7 +18,7 @@ import imitate_data
 from agents import ALGORITHMS
 from agents.loop import EVAL_SEED_BASE
 from agents.checkpoint import CheckpointError
-from agents.sweep import execute, final_evaluation, main, plan, run_sweep, trained_state
+from agents.sweep import execute, final_evaluation, main, plan, run_sweep, trained_state, unfinished, write_json
 from agents.table import paper_scores
 from helpers import SMALL
 from imitate_data import list_datasets
@@ -195,3 +195,33 @@ def test_run_without_ray_fails_in_one_line_naming_the_extra(monkeypatch, capsys)
     assert main(["run", "--algorithms", "bc", "--steps", "10"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and 'pip install -e ".[sweep]"' in err
+
+
+def test_a_run_whose_twin_has_a_result_or_runs_first_is_not_trained(tmp_path, capsys):
+    """ivlearn reads the expert split only: on a task's three datasets one run trains; bc-all
+    (the offline mixture) trains on each. A twin's result counts only with the run's settings."""
+    hopper = ["hopper-random+expert", "hopper-medium+expert", "hopper-random+few-expert"]
+    runs = plan(["ivlearn", "bc-all"], hopper + ["walker2d-random+expert"], [0], 100,
+                runs_root=tmp_path / "runs", results_root=tmp_path / "results")
+    by = {(run.algorithm, run.dataset): run for run in runs}
+    todo, twinned = unfinished(runs)
+    assert todo == [by["ivlearn", "hopper-random+expert"], by["ivlearn", "walker2d-random+expert"]] + [
+        by["bc-all", d] for d in hopper + ["walker2d-random+expert"]]
+    assert twinned == [(by["ivlearn", d], by["ivlearn", "hopper-random+expert"]) for d in hopper[1:]]
+
+    medium = by["ivlearn", "hopper-medium+expert"]
+    score = {"episodes": 50, "normalized_score": 1.0, "d4rl_normalized_score": 1.0}
+    write_json(medium.spec() | {"config": medium.config(), "final_evaluation": score, "wall_time_s": 1.0},
+               medium.result_path)
+    todo, twinned = unfinished(runs)
+    assert by["ivlearn", "hopper-random+expert"] not in todo
+    assert twinned == [(by["ivlearn", d], medium) for d in hopper if d != medium.dataset]
+    other = [dataclasses.replace(run, options={"alpha": 0.5}) for run in runs if run.algorithm == "ivlearn"]
+    assert dataclasses.replace(by["ivlearn", "hopper-random+expert"], options={"alpha": 0.5}) in unfinished(other)[0]
+
+    assert main(["status", "--results", str(tmp_path / "results"), "--runs", str(tmp_path / "runs"),
+                 "--algorithms", "ivlearn", "--datasets", *hopper, "walker2d-random+expert", "--seeds", "0",
+                 "--steps", "100"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [line.split()[0] for line in lines[:-1]] == ["twin", "done", "twin", "missing"]
+    assert lines[-1] == "1 done, 2 twin, 0 running, 1 missing"

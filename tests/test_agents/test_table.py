@@ -40,9 +40,30 @@ def test_a_rising_reference_row_is_not_extended():
 
 def test_budget_times_only_runs_that_did_not_resume():
     runs = [result(0, [1, 2], wall=1800), result(1, [1, 2], wall=3600), result(2, [1, 2], wall=60, resumed=10_000)]
-    assert budget(runs, 20_000) == [("recoil (bf16, compiled)", 2, pytest.approx(0.75), 1800, 3600)]
+    assert budget(runs, 20_000) == [("recoil (bf16, compiled)", 2, pytest.approx(0.75), 1800, 3600, 36)]
     md = markdown(runs, 20_000, datasets=["hopper-random+expert"])
-    assert "| recoil (bf16, compiled) | 2 | 0.75 | 1800, 3600 | 27 |" in md.split("## Budget")[1]
+    assert "| recoil (bf16, compiled) | 2 | 0.75 | 1800, 3600 | 27 (36 runs) |" in md.split("## Budget")[1]
+
+
+def test_runs_that_read_the_expert_split_only_stand_for_their_task_s_other_datasets():
+    """ivlearn's runs on hopper-random+expert fill hopper's other rows, marked, and count once;
+    recoil's, which read the offline mixture, fill only their own."""
+    runs = [result(s, [10, 20 + s], algorithm=a, wall=3600) for s in range(3) for a in ("ivlearn", "recoil")]
+    runs += [result(s, [1, 2], algorithm="ivlearn", dataset="walker2d-medium+expert") for s in range(3)]
+    md = markdown(runs, 20_000)
+    final = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:] for line in
+             md.split("## Final score")[1].split("## Every")[0].splitlines() if line.startswith("| hopper")
+             or line.startswith("| walker2d") or line.startswith("| ant")}
+    for dataset in ("hopper-medium+expert", "hopper-random+few-expert"):
+        assert final[dataset][-1].startswith("21.0 ± 0.8 (n=3, runs of hopper-random+expert)")
+        assert final[dataset][-2].startswith("missing")  # recoil
+    assert final["walker2d-random+expert"][-1].startswith("2.0 ± 0.0 (n=3, runs of walker2d-medium+expert)")
+    assert final["ant-random+expert"][-1].startswith("missing")
+    assert md.count("| ivlearn (bf16, compiled) | 3, runs of ") == 4
+    assert "9 runs." in md
+    budget_rows = md.split("## Budget")[1]
+    assert "| ivlearn (bf16, compiled) | 6 | 1.00 | 3600, 3600 | 12 (12 runs) |" in budget_rows
+    assert "| recoil (bf16, compiled) | 3 | 1.00 | 3600, 3600 | 36 (36 runs) |" in budget_rows
 
 
 def test_the_table_lists_the_extensions_and_pairs_the_paper_with_our_label():

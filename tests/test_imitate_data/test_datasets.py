@@ -434,7 +434,16 @@ def test_medium_and_few_expert_compositions_share_sources(small_dataset):
     medium = load_dataset("hopper-medium+expert", sizes=SMALL, progress=False)
     assert few.metadata["imitate_data"]["recipe"]["expert_trajectories"] == SMALL.few_expert_trajectories
     assert few.offline.is_expert.sum() < small_dataset.offline.is_expert.sum()
-    np.testing.assert_array_equal(few.expert.observations, small_dataset.expert.observations)
+    # One expert split, environment and reference scores: what expert_split_origin promises.
+    for other in (few, medium):
+        assert other.composition.expert_split_origin(SMALL) == small_dataset.composition.expert_split_origin(SMALL)
+        for key in ("observations", "actions", "next_observations", "rewards", "terminals", "timeouts",
+                    "initial_observations"):
+            np.testing.assert_array_equal(getattr(other.expert, key), getattr(small_dataset.expert, key))
+        assert (other.ref_min_score, other.ref_max_score) == (small_dataset.ref_min_score, small_dataset.ref_max_score)
+        assert other.metadata["env_spec"] == small_dataset.metadata["env_spec"]
+    assert parse_name("walker2d-random+expert").expert_split_origin(SMALL) != few.composition.expert_split_origin(SMALL)
+    assert few.composition.expert_split_origin(DatasetSizes()) == "imitate/hopper/expert-v0[:1000]"
     assert medium.metadata["imitate_data"]["recipe"]["offline_source"] == source_id("hopper", "medium", SMALL)
     assert zoo.status(medium.composition, SMALL) == []
 
