@@ -78,8 +78,9 @@ PROTOCOL = """Protocol (issue 17). Methods: `recoil` (the Table 1 method, per-ta
 returns, or per dataset in `agents.recoil.DATASET_SETTINGS` where its critics diverged under its
 task's setting and the rule chose again on that dataset; those first runs are in
 results/superseded/), `smodice`, `oril`, `rce` with the released hyperparameters; reference rows
-`bc` (expert split) and `ivlearn`. 100k gradient steps per run (the released code runs 1M),
-learning-rate schedules spanning the run, an evaluation every 10k steps over 10 episodes and a
+""" + " and ".join(f"`{name}`" for name in REFERENCE_ROWS) + """ (on the expert split only: their runs on one of
+a task's datasets stand for the other two). 100k gradient steps per run (the released code runs
+1M), learning-rate schedules spanning the run, an evaluation every 10k steps over 10 episodes and a
 final evaluation over 50 seeded episodes; seeds 0, 1, 2 per cell. Precision, one per method over
 all its cells: `recoil` in bf16 autocast with float32 value heads (issue 18: scores unchanged
 against fp32 on hopper), on cores with AMX; the others in fp32, since some machines of the
