@@ -413,6 +413,12 @@ def _status_line(state: str, algorithm: str, dataset: str, stem: str, results_ro
         result = _read_json(Path(results_root) / algorithm / dataset / f"{stem}.json")
         if result:
             line += f"  {_summary(result)}"
+    elif state == "twin":
+        for path in sorted((Path(results_root) / algorithm).glob(f"*/{stem}.json")):
+            result = _read_json(path)
+            if result and dataset in twin_cells(result):
+                line += f"  {path.parent.name}'s run stands for it"
+                break
     elif state == "running":
         folder = Path(runs_root) / algorithm / dataset / stem
         log = (folder / "log.csv").read_text().strip().splitlines() if (folder / "log.csv").exists() else []

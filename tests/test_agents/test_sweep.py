@@ -224,4 +224,5 @@ def test_a_run_whose_twin_has_a_result_or_runs_first_is_not_trained(tmp_path, ca
                  "--steps", "100"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert [line.split()[0] for line in lines[:-1]] == ["twin", "done", "twin", "missing"]
+    assert lines[0].endswith("hopper-medium+expert's run stands for it")
     assert lines[-1] == "1 done, 2 twin, 0 running, 1 missing"
