@@ -378,19 +378,30 @@ def _stems(root: Path, depth_glob: str) -> set[tuple[str, str, str]]:
     return found
 
 
-def run_states(results_root: Path, runs_root: Path, algorithms: list[str] | None = None,
-               datasets: list[str] | None = None, stems: list[str] | None = None
-               ) -> list[tuple[str, str, str, str]]:
-    """(state, algorithm, dataset key, stem) over the grid: done (a result), twin (no result of its
-    own: a twin's result stands for it, see ``unfinished``), running (a checkpoint but no result:
-    in progress, or interrupted and resumed by the next ``run``) or missing. An axis left None is
-    filled with what exists on disk (datasets: the twelve as well)."""
+def stand_ins(results_root: Path) -> dict[tuple[str, str, str], str]:
+    """{(algorithm, dataset key, stem): the dataset key whose result stands for it} for the runs
+    without a result of their own that a twin's result stands for (see ``unfinished``); the
+    first twin by name where several have one."""
     done = _stems(results_root, "*/*/*.json")
-    twinned = set()
-    for a, d, s in done:
+    standing: dict[tuple[str, str, str], str] = {}
+    for a, d, s in sorted(done):
         result = _read_json(Path(results_root) / a / d / f"{s}.json")
         if result and a in ALGORITHMS:
-            twinned |= {(a, twin, s) for twin in twin_cells(result)}
+            for twin in twin_cells(result):
+                if (a, twin, s) not in done:
+                    standing.setdefault((a, twin, s), d)
+    return standing
+
+
+def run_states(results_root: Path, runs_root: Path, algorithms: list[str] | None = None,
+               datasets: list[str] | None = None, stems: list[str] | None = None,
+               standing: dict[tuple[str, str, str], str] | None = None) -> list[tuple[str, str, str, str]]:
+    """(state, algorithm, dataset key, stem) over the grid: done (a result), twin (no result of its
+    own: a twin's result stands for it, ``stand_ins``, given or read here), running (a checkpoint
+    but no result: in progress, or interrupted and resumed by the next ``run``) or missing. An axis
+    left None is filled with what exists on disk (datasets: the twelve as well)."""
+    done = _stems(results_root, "*/*/*.json")
+    twinned = stand_ins(results_root) if standing is None else standing
     started = {(a, d, s) for a, d, s in _stems(runs_root, "*/*/*") if (Path(runs_root) / a / d / s / "checkpoint.pt").exists()}
     found = done | started
     algorithms = algorithms or sorted({a for a, _, _ in found})
@@ -407,18 +418,15 @@ def run_states(results_root: Path, runs_root: Path, algorithms: list[str] | None
     return states
 
 
-def _status_line(state: str, algorithm: str, dataset: str, stem: str, results_root: Path, runs_root: Path) -> str:
+def _status_line(state: str, algorithm: str, dataset: str, stem: str, results_root: Path, runs_root: Path,
+                 standing: dict[tuple[str, str, str], str]) -> str:
     line = f"{state:8} {algorithm:16} {dataset:30} {stem}"
     if state == "done":
         result = _read_json(Path(results_root) / algorithm / dataset / f"{stem}.json")
         if result:
             line += f"  {_summary(result)}"
     elif state == "twin":
-        for path in sorted((Path(results_root) / algorithm).glob(f"*/{stem}.json")):
-            result = _read_json(path)
-            if result and dataset in twin_cells(result):
-                line += f"  {path.parent.name}'s run stands for it"
-                break
+        line += f"  {standing[(algorithm, dataset, stem)]}'s run stands for it"
     elif state == "running":
         folder = Path(runs_root) / algorithm / dataset / stem
         log = (folder / "log.csv").read_text().strip().splitlines() if (folder / "log.csv").exists() else []
@@ -535,12 +543,13 @@ def main(argv: list[str] | None = None) -> int:
                 stems = [Run("", "", seed, args.steps, precision=args.precision).stem for seed in args.seeds]
             elif args.seeds is not None or args.steps is not None:
                 raise ValueError("status: give --seeds and --steps together (or neither: what exists)")
-            states = run_states(args.results, args.runs, args.algorithms, datasets, stems)
+            standing = stand_ins(args.results)
+            states = run_states(args.results, args.runs, args.algorithms, datasets, stems, standing)
             if not states:
                 print(f"no runs found under {args.results} or {args.runs}")
                 return 0
             for state in states:
-                print(_status_line(*state, args.results, args.runs))
+                print(_status_line(*state, args.results, args.runs, standing))
             counts = {s: sum(1 for st in states if st[0] == s) for s in ("done", "twin", "running", "missing")}
             print(", ".join(f"{n} {s}" for s, n in counts.items() if n or s != "twin"))
             return 0
