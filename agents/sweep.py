@@ -508,7 +508,8 @@ def _parser() -> argparse.ArgumentParser:
     folders(status)
 
     table = commands.add_parser("table", help="Markdown table and figure of the results, the paper's beside")
-    table.add_argument("--steps", type=int, default=None, help="default: the largest found")
+    table.add_argument("--steps", type=int, default=None,
+                       help="default: the step count most results have (of equals, the largest)")
     table.add_argument("--algorithms", nargs="+", default=None, help="default: those found and the paper's")
     table.add_argument("--datasets", nargs="+", default=None, help="default: the twelve and any found")
     table.add_argument("--results", type=Path, default=RESULTS_ROOT)

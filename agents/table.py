@@ -9,6 +9,7 @@ import dataclasses
 import json
 import math
 import re
+from collections import Counter
 from pathlib import Path
 from typing import NamedTuple
 
@@ -23,6 +24,8 @@ PAPER_TABLE = Path(__file__).with_name("paper_table1.json")
 SCALES = {"d4rl": "d4rl_normalized_score", "ours": "normalized_score"}
 # The protocol's reference rows run at one length: the 300k rule is for the Table 1 methods.
 REFERENCE_ROWS = ("bc", "ivlearn")
+# The protocol's length, and its extension's: a cell still rising at the first runs to the second.
+PROTOCOL_STEPS, EXTENSION_STEPS = 100_000, 300_000
 
 
 def paper_scores() -> tuple[dict[tuple[str, str], tuple[float, float]], str]:
@@ -133,12 +136,13 @@ class RunCost(NamedTuple):
     core_hours: float  # their median wall time per run (one run holds one core)
     fastest_s: float
     slowest_s: float
-    table_runs: int  # the runs that fill its 12 rows x 3 seeds (fewer where twins share runs)
+    table_runs: int  # the runs that fill its cells x 3 seeds (fewer where twins share runs)
 
 
-def budget(results: list[dict], steps: int) -> list[RunCost]:
+def budget(results: list[dict], steps: int, cells_per_column: dict[str, int] | None = None) -> list[RunCost]:
     """Per algorithm, the wall time of its runs at ``steps`` that did not resume (a resumed
-    run's time covers only its last part)."""
+    run's time covers only its last part). Its table runs fill ``cells_per_column[label]``
+    cells, by default the 12 datasets with a task's twins (``twin_cells``) counted once."""
     rows = []
     for algorithm in sorted({label(r) for r in results}):
         walls = [r["wall_time_s"] for r in results if label(r) == algorithm and r["steps"] == steps
@@ -147,8 +151,9 @@ def budget(results: list[dict], steps: int) -> list[RunCost]:
             example = next(r for r in results if label(r) == algorithm)
             twins = {frozenset([dataset, *twin_cells(example | {"dataset": dataset, "sizes": None})])
                      for dataset in list_datasets()}
+            cells = len(twins) if cells_per_column is None else cells_per_column.get(algorithm, 0)
             rows.append(RunCost(algorithm, len(walls), float(np.median(walls)) / 3600, min(walls), max(walls),
-                                3 * len(twins)))
+                                3 * cells))
     return rows
 
 
@@ -159,7 +164,6 @@ def disagrees(group: list[dict], paper: tuple[float, float]) -> bool:
     return abs(float(np.mean(finals)) - paper[0]) > float(np.std(finals)) + paper[1]
 
 
-FINDINGS = "table1_findings.md"
 _SECTION = re.compile(r"^## (\S+)$", re.MULTILINE)
 
 
@@ -185,15 +189,23 @@ def read_findings(path: Path) -> dict[str, str]:
     return findings
 
 
-def read_notes(path: Path | None) -> dict:
-    """``{"checks": read_findings(table1_findings.md), "checks_file": its path, "costs":
-    run_cost.json}`` from the files beside the results, where they exist."""
+def findings_file(table: str) -> str:
+    """The findings file of the table written to ``<table>.md``: each table has its own, since
+    what was checked on a cell's runs at one length says nothing of its runs at another."""
+    return f"{table}_findings.md"
+
+
+FINDINGS = findings_file("table1")  # the protocol table's
+
+
+def read_notes(path: Path | None, table: str = "table1") -> dict:
+    """``{"checks": read_findings(<table>_findings.md) where it exists, "checks_file": its path,
+    "costs": run_cost.json where it exists}`` from the files beside the results."""
     if path is None:
         return {}
-    notes = {}
-    if (path / FINDINGS).exists():
-        notes["checks"] = read_findings(path / FINDINGS)
-        notes["checks_file"] = str(path / FINDINGS)
+    notes: dict = {"checks_file": str(path / findings_file(table))}
+    if (path / findings_file(table)).exists():
+        notes["checks"] = read_findings(path / findings_file(table))
     if (path / "run_cost.json").exists():
         notes["costs"] = json.loads((path / "run_cost.json").read_text())
     return notes
@@ -203,7 +215,29 @@ def _mean_std(values: list[float], digits: int = 1) -> str:
     return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
 
 
-def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datasets: list[str] | None):
+class Cells(NamedTuple):
+    """A table's cells at one step count, as ``markdown`` and ``figure`` lay them out."""
+    groups: dict[tuple[str, str], list[dict]]  # (column, dataset) -> its runs, seed order
+    columns: list[str]
+    rows: list[str]
+    paper: dict[tuple[str, str], tuple[float, float]]
+    shared: dict[tuple[str, str], str]  # a twin cell -> the dataset whose runs fill it
+    extended: list[tuple[str, str]] | None  # in the extension table: the cells its rule sends there
+
+
+def rising_cells(cells: Cells) -> list[tuple[str, str]]:
+    """The (column, dataset) cells of ``cells`` still rising at their last step (``still_rising``)."""
+    return [(a, d) for (a, d), group in sorted(cells.groups.items())
+            if a in cells.columns and d in cells.rows and still_rising(group)]
+
+
+def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datasets: list[str] | None) -> Cells:
+    """The cells at ``steps``. The extension table (``EXTENSION_STEPS``) holds the cells that
+    the rule sends there from the protocol's length, and any others run to its length: only
+    their columns and rows unless ``algorithms`` or ``datasets`` are given."""
+    extended = (rising_cells(_cells(results, PROTOCOL_STEPS, algorithms, datasets))
+                if steps == EXTENSION_STEPS else None)
+    algorithm_of = {label(r): r["algorithm"] for r in results}  # the extended cells' labels too
     results = [r for r in results if r["steps"] == steps]
     paper_by_algorithm, _ = paper_scores()
     cells: dict[tuple[str, str], list[dict]] = {}
@@ -220,17 +254,22 @@ def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datase
     # and a paper algorithm gets a column of its own only while no result of it exists. Columns
     # follow the paper's order (RCE, ORIL, SMODICE, ReCOIL), other algorithms after them.
     paper_algorithms = list(dict.fromkeys(a for a, _ in paper_by_algorithm))
-    algorithm_of = {a: a for a in paper_algorithms} | {label(r): r["algorithm"] for r in results}
+    algorithm_of = {a: a for a in paper_algorithms} | algorithm_of
     paper = {(column, dataset): paper_by_algorithm[(algorithm, dataset)]
              for column, algorithm in algorithm_of.items() for _, dataset in paper_by_algorithm
              if (algorithm, dataset) in paper_by_algorithm}
     found = sorted({a for a, _ in cells})
     with_results = {algorithm_of[f] for f in found}
     paper_order = {a: i for i, a in enumerate(paper_algorithms)}
-    columns = algorithms or sorted([a for a in paper_algorithms if a not in with_results] + found,
-                                   key=lambda c: (paper_order.get(algorithm_of[c], len(paper_order)), c))
+    # The extension table's columns and rows are those of its cells; the protocol table's, all.
+    present = set(cells) | set(extended or [])
+    shown = (sorted({a for a, _ in present}) if extended is not None
+             else [a for a in paper_algorithms if a not in with_results] + found)
+    columns = algorithms or sorted(shown, key=lambda c: (paper_order.get(algorithm_of[c], len(paper_order)), c))
     rows = datasets or list_datasets() + sorted({d for _, d in cells} - set(list_datasets()))
-    return cells, columns, rows, paper, shared
+    if extended is not None:
+        rows = datasets or [d for d in rows if any(r == d for _, r in present)]
+    return Cells(cells, columns, rows, paper, shared, extended)
 
 
 def markdown(results: list[dict], steps: int, algorithms: list[str] | None = None,
@@ -238,7 +277,8 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
     """The results file. ``notes`` (``read_notes``): what each cell's runs show and what was
     checked, and ``benchmarks/run_cost.py``'s projected costs."""
     notes = notes or {}
-    cells, columns, rows, paper, shared = _cells(results, steps, algorithms, datasets)
+    table = _cells(results, steps, algorithms, datasets)
+    cells, columns, rows, paper, shared, extended = table
     _, source = paper_scores()
     used = [r for key, group in cells.items() if key not in shared for r in group]
     finals = sorted({r["final_episodes"] for r in used})
@@ -247,7 +287,15 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
     def of(algorithm: str, dataset: str) -> str:
         return f", runs of {shared[(algorithm, dataset)]}" if (algorithm, dataset) in shared else ""
 
+    def absent(algorithm: str, dataset: str) -> str:
+        return "not extended" if extended is not None and (algorithm, dataset) not in extended else "missing"
+
     lines = [f"# Results at {steps} gradient steps", "", PROTOCOL, ""]
+    if extended is not None:
+        lines += [f"This is the extension table: the cells still rising at {PROTOCOL_STEPS} steps by the rule "
+                  f"(the {PROTOCOL_STEPS}-step table's \"Extensions\"), run to {steps} steps for that method. "
+                  "\"not extended\": a cell the rule leaves at "
+                  f"{PROTOCOL_STEPS} steps.", ""]
     if command:
         lines += [f"`{command}`", ""]
     lines += [
@@ -268,7 +316,7 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
         for algorithm in columns:
             group = cells.get((algorithm, dataset))
             text = (f"{_mean_std([final_score(r, 'd4rl') for r in group])} (n={len(group)}{of(algorithm, dataset)})"
-                    if group else "missing")
+                    if group else absent(algorithm, dataset))
             if (algorithm, dataset) in paper:
                 text += " [{:.2f} ± {:.2f}]".format(*paper[(algorithm, dataset)])
             row.append(text)
@@ -290,11 +338,13 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
     lines += ["", "## Budget", "",
               "Wall time of the runs that did not resume (a resumed run's covers only its last part), on the "
               "machine that made each (see each JSON's `host`): the median, the fastest and the slowest, and what "
-              "the runs of a method's 12 cells x 3 seeds cost at the median (36 runs, or fewer where its runs on one "
-              "of a task's datasets stand for the others).", "",
+              + ("the runs of a method's extended cells x 3 seeds cost at the median." if extended is not None else
+                 "the runs of a method's 12 cells x 3 seeds cost at the median (36 runs, or fewer where its runs on "
+                 "one of a task's datasets stand for the others)."), "",
               "| algorithm | runs timed | core-hours per run | fastest, slowest (s) | core-hours for its table runs |",
               "|---|---|---|---|---|"]
-    timed = budget(used, steps)
+    timed = budget(used, steps, None if extended is None else
+                   {column: sum(1 for a, _ in extended if a == column) for column in columns})
     lines += [f"| {t.algorithm} | {t.runs} | {t.core_hours:.2f} | {t.fastest_s:.0f}, {t.slowest_s:.0f} "
               f"| {t.table_runs * t.core_hours:.0f} ({t.table_runs} runs) |" for t in timed]
     costs = notes.get("costs")
@@ -319,11 +369,18 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
                 anchor = costs["anchors"][command]
                 lines.append(f"- {', '.join(algorithms)}: `{command}` (anchor {anchor['algorithm']} on "
                              f"{anchor['task']}, {anchor['wall_s'] / 3600:.2f} core-hours per run)")
-    rising = [(a, d) for (a, d), group in sorted(cells.items()) if a in columns and d in rows and still_rising(group)]
-    lines += ["", "## Extensions", "",
-              "Cells of the Table 1 methods still rising at the last step by the protocol's rule (run to 300k "
-              f"steps for that method; the reference rows, {', '.join(REFERENCE_ROWS)}, run at one length):", ""]
-    lines += [f"- {d}, {a}" for a, d in rising] or ["- none"]
+    lines += ["", "## Extensions", ""]
+    if extended is None:
+        lines += ["Cells of the Table 1 methods still rising at the last step by the protocol's rule (run to "
+                  f"{EXTENSION_STEPS} steps for that method; the reference rows, {', '.join(REFERENCE_ROWS)}, run at "
+                  "one length):", ""]
+        lines += [f"- {d}, {a}" for a, d in rising_cells(table)]
+    else:
+        lines += [f"Cells still rising at {PROTOCOL_STEPS} steps by the protocol's rule, and their runs here:", ""]
+        lines += [f"- {d}, {a}: " + (f"n={len(cells[(a, d)])} (seeds {', '.join(str(r['seed']) for r in cells[(a, d)])})"
+                                     if (a, d) in cells else "missing") for a, d in extended]
+    if lines[-1] == "":
+        lines.append("- none")
     diverged = [(d, r, critic_divergence(r)) for d in rows for a in columns for r in cells.get((a, d), [])]
     lines += ["", "## Critics that diverged", "",
               "Runs whose logged critic statistics (at each periodic evaluation) fail the divergence rule that "
@@ -372,7 +429,7 @@ def figure(results: list[dict], steps: int, path: Path, algorithms: list[str] | 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cells, columns, rows, paper, _ = _cells(results, steps, algorithms, datasets)
+    cells, columns, rows, paper, _, _ = _cells(results, steps, algorithms, datasets)
     colours = {a: plt.get_cmap("tab10")(i % 10) for i, a in enumerate(columns)}
     ncols = min(3, len(rows))
     nrows = math.ceil(len(rows) / ncols)
@@ -412,17 +469,21 @@ def figure(results: list[dict], steps: int, path: Path, algorithms: list[str] | 
 def write_table(results_root: Path, out: Path, steps: int | None = None, algorithms: list[str] | None = None,
                 datasets: list[str] | None = None) -> tuple[Path, Path]:
     """``out``.md and ``out``.png from the results under ``results_root`` at ``steps`` gradient
-    steps (default: the largest step count found)."""
+    steps (default: the step count most results have, the protocol table's rather than its few
+    extensions'; of equals, the largest). Its findings come from ``<out name>_findings.md``
+    beside the results folder (``read_notes``)."""
     results = load_results(results_root)
     if steps is None:
         if not results:
             raise FileNotFoundError(f"no results under {results_root}: run imitate-sweep run first, or give --steps")
-        steps = max(r["steps"] for r in results)
+        counts = Counter(r["steps"] for r in results)
+        steps = max(counts, key=lambda s: (counts[s], s))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     md, png = out.with_name(out.name + ".md"), out.with_name(out.name + ".png")
     command = f"imitate-sweep table --steps {steps} --results {results_root} --out {out}"
     with atomic_file(md) as tmp:
-        tmp.write_text(markdown(results, steps, algorithms, datasets, command, read_notes(Path(results_root).parent)))
+        tmp.write_text(markdown(results, steps, algorithms, datasets, command,
+                                read_notes(Path(results_root).parent, out.name)))
     figure(results, steps, png, algorithms, datasets)
     return md, png

@@ -1,11 +1,13 @@
 """The Table 1 writer's protocol rules, on synthetic result records (no training)."""
 from __future__ import annotations
 
+import json
 import re
 
 import pytest
 
-from agents.table import budget, critic_divergence, disagrees, markdown, read_findings, read_notes, still_rising
+from agents.table import (budget, critic_divergence, disagrees, markdown, read_findings, read_notes, still_rising,
+                          write_table)
 
 
 def result(seed: int, curve: list[float], wall: float = 3600.0, resumed: int | None = None,
@@ -109,7 +111,9 @@ def test_findings_are_read_one_section_per_cell(tmp_path):
     assert notes == {"checks": {"recoil/hopper-random+expert": "The critics\nhold.",
                                 "rce/ant-medium+expert": "Still rising."},
                      "checks_file": str(tmp_path / "table1_findings.md")}
-    assert read_notes(tmp_path / "nothing here") == {}
+    assert read_notes(tmp_path / "nothing here") == {"checks_file": str(tmp_path / "nothing here" / "table1_findings.md")}
+    # each table has its own findings: the 300k table's are not the 100k table's
+    assert read_notes(tmp_path, "table1-300k") == {"checks_file": str(tmp_path / "table1-300k_findings.md")}
     # the table names the file its findings came from
     md = markdown([result(s, [10, 93 + s]) for s in range(3)], 20_000, datasets=["hopper-random+expert"], notes=notes)
     assert f"checked all the same ({tmp_path / 'table1_findings.md'}):" in md
@@ -182,3 +186,46 @@ def test_columns_follow_the_papers_order_whatever_the_labels():
     md = markdown(runs, 20_000, datasets=["hopper-random+expert"])
     header = md.split("## Final score")[1].split("\n")[2]
     assert header == "| dataset | rce | oril | smodice (compiled) | recoil (bf16, compiled) | bc (bf16, compiled) |"
+
+
+def test_the_extension_table_holds_the_cells_the_rule_sends_there():
+    """At 300k: the cells still rising at 100k (rce on halfcheetah-medium+expert, one seed run so
+    far), the others that reached 300k, and nothing the rule left at 100k; the budget counts
+    the extended cells' runs, not 36."""
+    def curve(top: float, steps: int) -> list[float]:
+        return [top * (k + 1) * 10_000 / steps for k in range(steps // 10_000)]
+
+    rising = [result(s, curve(60 + s, 100_000), algorithm="rce", dataset="halfcheetah-medium+expert")
+              for s in range(3)]
+    flat = [result(s, [50.0] * 10, algorithm="rce") for s in range(3)]  # hopper-random+expert
+    extension = [result(0, curve(80, 300_000), wall=7200, algorithm="rce", dataset="halfcheetah-medium+expert")]
+    md = markdown(rising + flat + extension, 300_000)
+    assert "This is the extension table" in md
+    final = md.split("## Final score")[1].split("## Every")[0]
+    assert final.splitlines()[2] == "| dataset | rce (bf16, compiled) |"
+    assert [line.split(" | ")[0] for line in final.splitlines()[4:] if line] == ["| halfcheetah-medium+expert"]
+    assert "80.0 ± 0.0 (n=1) [61.14 ± 18.31]" in final
+    extensions = md.split("## Extensions")[1].split("##")[0]
+    assert "- halfcheetah-medium+expert, rce (bf16, compiled): n=1 (seeds 0)" in extensions
+    assert "| rce (bf16, compiled) | 1 | 2.00 | 7200, 7200 | 6 (3 runs) |" in md.split("## Budget")[1]
+    # a cell the rule sends there without a run yet is missing; another rising cell shows that
+    more = [result(s, curve(40 + s, 100_000), algorithm="rce", dataset="ant-medium+expert") for s in range(3)]
+    md = markdown(rising + flat + extension + more, 300_000)
+    assert "- ant-medium+expert, rce (bf16, compiled): missing" in md.split("## Extensions")[1]
+    assert "| ant-medium+expert | missing [81.18 ± 29.73] |" in md
+    assert "6 (3 runs)" not in md and "12 (6 runs)" in md
+
+
+def test_the_table_defaults_to_the_step_count_most_runs_have_and_its_own_findings(tmp_path):
+    runs = tmp_path / "results" / "runs"
+    for k, run in enumerate([result(s, [10, 20, 30 + s]) for s in range(3)] + [result(0, [10, 20, 30, 40, 50])]):
+        path = runs / run["algorithm"] / run["dataset"] / f"run{k}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(run))
+    (tmp_path / "results" / "table1_findings.md").write_text("## recoil/hopper-random+expert\nChecked at 30k.\n")
+    md, _ = write_table(runs, tmp_path / "results" / "table1")
+    assert md.read_text().startswith("# Results at 30000 gradient steps")
+    assert "Checked at 30k." in md.read_text()
+    md, _ = write_table(runs, tmp_path / "results" / "table1-50k", steps=50_000)
+    assert "Checked at 30k." not in md.read_text()
+    assert "Not checked yet." in md.read_text()  # 50.0 against the paper's 95.04 ± 4.48
