@@ -190,8 +190,7 @@ def test_columns_follow_the_papers_order_whatever_the_labels():
 
 def test_the_extension_table_holds_the_cells_the_rule_sends_there():
     """At 300k: the cells still rising at 100k (rce on halfcheetah-medium+expert, one seed run so
-    far), the others that reached 300k, and nothing the rule left at 100k; the budget counts
-    the extended cells' runs, not 36."""
+    far) and nothing the rule left at 100k; the budget counts the extended cells' runs, not 36."""
     def curve(top: float, steps: int) -> list[float]:
         return [top * (k + 1) * 10_000 / steps for k in range(steps // 10_000)]
 
