@@ -203,9 +203,10 @@ def read_notes(path: Path | None, table: str = "table1") -> dict:
     "costs": run_cost.json where it exists}`` from the files beside the results."""
     if path is None:
         return {}
-    notes: dict = {"checks_file": str(path / findings_file(table))}
-    if (path / findings_file(table)).exists():
-        notes["checks"] = read_findings(path / findings_file(table))
+    findings = path / findings_file(table)
+    notes: dict = {"checks_file": str(findings)}
+    if findings.exists():
+        notes["checks"] = read_findings(findings)
     if (path / "run_cost.json").exists():
         notes["costs"] = json.loads((path / "run_cost.json").read_text())
     return notes
