@@ -14,7 +14,6 @@ import csv
 import dataclasses
 import difflib
 import shutil
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from tqdm import tqdm
 
 from agents import checkpoint as checkpoints
 from agents.algorithm import Algorithm
+from agents.bf16 import emulated_bf16_gemms
 from agents.compile import compile_losses
 from agents.data import TrainingData, prepare
 from agents.options import check_options, check_run_arguments
@@ -39,9 +39,7 @@ PRECISIONS = ("fp32", "bf16", "auto")
 
 def native_bf16(device: str = "cpu") -> bool:
     """Whether ``device`` runs bf16 matmuls in hardware kernels: on a CPU, oneDNN's bf16 path
-    (AVX-512 or AMX). Without it, bf16 autocast falls back to reference kernels: a compiled
-    ``recoil`` update took 1.56 s against 81 ms in fp32 on an AVX2-only AMD EPYC (19x; ``bc``'s
-    14x; ``benchmarks/bench_precision.py``)."""
+    (AVX-512 or AMX). Without it, bf16 updates run with emulated products (``agents.bf16``)."""
     kind = device.split(":")[0]
     if kind == "cuda":
         return torch.cuda.is_bf16_supported()
@@ -49,17 +47,12 @@ def native_bf16(device: str = "cpu") -> bool:
 
 
 def resolve_precision(precision: str, device: str = "cpu") -> str:
-    """``precision`` itself, or for ``"auto"`` bf16 where ``device`` has native bf16, else fp32.
-    An explicit ``"bf16"`` on a device without it is honoured, with a warning of its cost."""
+    """``precision`` itself, or for ``"auto"`` bf16 where ``device`` has native bf16, else fp32
+    (emulated bf16 costs a little more than fp32: ``benchmarks/bench_precision.py``)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {precision!r}")
     if precision == "auto":
         return "bf16" if native_bf16(device) else "fp32"
-    if precision == "bf16" and not native_bf16(device):
-        warnings.warn(f"precision='bf16' on {device} without native bf16 matmuls (no AVX-512/AMX: CPU "
-                      f"capability {torch.backends.cpu.get_cpu_capability()}): updates run 14-19x slower "
-                      "than fp32 there. Use precision='fp32' or 'auto' (imitate-train --precision auto).",
-                      RuntimeWarning, stacklevel=3)
     return precision
 
 
@@ -67,10 +60,36 @@ def update_precision(device: str, precision: str) -> contextlib.AbstractContextM
     """The context of one update: bf16 autocast for ``precision="bf16"``, without autocast's
     weight-cast cache. An update steps a network and may use it again (ReCOIL's V after its
     step), and the cache would serve the pre-step bf16 weights until the region ends. Compiled
-    losses cast inside their graphs, so their results are the same either way."""
+    losses cast inside their graphs, so their results are the same either way. On a CPU without
+    native bf16 the products inside are emulated (``agents.bf16``): autocast's reference kernels
+    there took 14-19x fp32's time."""
     if precision != "bf16":
         return contextlib.nullcontext()
-    return torch.autocast(device.split(":")[0], dtype=torch.bfloat16, cache_enabled=False)
+    autocast = torch.autocast(device.split(":")[0], dtype=torch.bfloat16, cache_enabled=False)
+    if device.split(":")[0] != "cpu" or native_bf16(device):
+        return autocast
+    return _Both(emulated_bf16_gemms(), autocast)
+
+
+class _Both:
+    """Two reusable contexts entered as one, reusable too (a generator context is not)."""
+
+    def __init__(self, outer: contextlib.AbstractContextManager, inner: contextlib.AbstractContextManager):
+        self.outer, self.inner = outer, inner
+
+    def __enter__(self) -> None:
+        self.outer.__enter__()
+        try:
+            self.inner.__enter__()
+        except BaseException:
+            self.outer.__exit__(None, None, None)
+            raise
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self.inner.__exit__(*exc)
+        finally:
+            self.outer.__exit__(*exc)
 
 
 def resolved_config(algorithm: type[Algorithm], composition: Composition, options: dict) -> object:
@@ -272,8 +291,9 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
 
     ``precision="bf16"`` runs the updates' matmuls under bf16 autocast (AMX on recent x86
     CPUs; see benchmarks/bench_agents.py); network outputs and losses stay float32. On a CPU
-    without native bf16 that is far slower than fp32: ``"auto"`` takes bf16 only where
-    ``native_bf16(device)``, and the checkpoint records the precision it took. ``compile=True``
+    without native bf16 the products are emulated (``agents.bf16``), at a little more than
+    fp32's cost: ``"auto"`` takes bf16 only where ``native_bf16(device)``, and the checkpoint
+    records the precision it took. ``compile=True``
     runs the algorithm's ``compiled`` loss methods through torch.compile and its ``fused`` ones
     with their gradient as one graph (a few seconds of compilation first; the results match
     eager ones up to float rounding, so a run resumes only with the setting it started with).

@@ -37,7 +37,7 @@ import torch
 import imitate_data
 from agents.cli import options_of
 from agents import checkpoint as checkpoints
-from agents.loop import Learner, expert_split_twins, make_config, resolved_config, train
+from agents.loop import Learner, expert_split_twins, make_config, native_bf16, resolved_config, train
 from agents.registry import ALGORITHMS
 from agents.table import twin_cells, write_table
 from imitate_data import (DatasetError, DatasetSizes, atomic_write_text, list_datasets, load_dataset,
@@ -263,7 +263,10 @@ def execute(run: Run) -> dict:
                                           dataset.metadata["d4rl_ref_max_score"]]},
             "wall_time_s": round(time.perf_counter() - start, 2),  # of the attempt that finished it
             "resumed_from_step": resumed_from,
-            "host": socket.gethostname(), "package_version": imitate_data.__version__,
+            "host": socket.gethostname(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            # bf16 products in hardware kernels or emulated (agents.bf16), on the host that finished it
+            **({"bf16_products": "native" if native_bf16() else "emulated"} if run.precision == "bf16" else {}),
+            "package_version": imitate_data.__version__,
             "torch_version": torch.__version__, "git_commit": commit, "git_dirty": dirty,
             "finished": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
 

@@ -132,11 +132,9 @@ def test_a_learner_of_an_unknown_algorithm_names_the_close_ones(small_dataset):
 
 @pytest.mark.parametrize("native", [True, False])
 def test_auto_precision_takes_bf16_only_where_the_cpu_has_native_bf16(small_dataset, tmp_path, monkeypatch, native):
-    """Without native bf16 (AVX2-only CPUs) autocast runs reference kernels 14-19x slower than
+    """Without native bf16 (AVX2-only CPUs) bf16 runs emulated products, a little slower than
     fp32 (benchmarks/bench_precision.py): "auto" then trains in fp32 and says so in the
-    checkpoint; an explicit "bf16" is honoured with a warning that names the fix."""
-    import warnings
-
+    checkpoint; an explicit "bf16" is honoured."""
     from agents import checkpoint as checkpoints
     from agents import loop
 
@@ -144,12 +142,6 @@ def test_auto_precision_takes_bf16_only_where_the_cpu_has_native_bf16(small_data
     train("bc", small_dataset, steps=4, eval_every=4, eval_episodes=1, progress=False, precision="auto",
           out_dir=tmp_path / "auto", batch_size=32)
     assert checkpoints.load(tmp_path / "auto" / "checkpoint.pt")["precision"] == ("bf16" if native else "fp32")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        assert loop.resolve_precision("bf16") == "bf16"
-    slow = [w for w in caught if issubclass(w.category, RuntimeWarning) and "native bf16" in str(w.message)]
-    assert len(slow) == (0 if native else 1)
-    if not native:
-        assert "precision='fp32' or 'auto'" in str(slow[0].message)
+    assert loop.resolve_precision("bf16") == "bf16"
     with pytest.raises(ValueError, match="precision must be one of 'fp32', 'bf16', 'auto', got 'fp16'"):
         loop.resolve_precision("fp16")

@@ -31,7 +31,7 @@ STEPS = 600
 SETTINGS = dict(eval_every=100, eval_episodes=2, final_episodes=3, sizes=SMALL,
                 options={"lr": 1e-3, "standardize": True})  # standardize: the final evaluation's data path too
 # What differs between two runs of the same unit by design: when, where and how long.
-VOLATILE = {"wall_time_s", "resumed_from_step", "host", "finished", "git_commit", "git_dirty"}
+VOLATILE = {"wall_time_s", "resumed_from_step", "host", "cpu_capability", "finished", "git_commit", "git_dirty"}
 
 
 @pytest.fixture(scope="module")
