@@ -51,7 +51,7 @@ def _save(ctx, inputs: tuple, output: torch.Tensor) -> None:
 
 
 def _backward(ctx, grad: torch.Tensor) -> tuple:
-    # The gradients of a bf16 addmm/baddbmm under autocast: bf16 products, the bias's a bf16 sum.
+    # The gradients of a bf16 addmm/baddbmm under autocast: bf16 products; the bias's, a bf16 sum.
     a, b = ctx.saved_tensors
     grad = grad.to(BF16)
     grad_a = bf16_gemm(grad, b.transpose(-1, -2), None) if ctx.needs_input_grad[0] else None
@@ -119,8 +119,10 @@ class emulated_bf16_gemms:
     emulated; on leaving, autocast's own kernels are back. Reusable, as ``torch.autocast``.
 
     torch.compile's caches key a graph on the traced Python code, which does not show which
-    kernels autocast runs, so they are off inside: a graph compiled with autocast's reference
-    kernels would otherwise be served to an emulated run, and the other way round."""
+    kernels autocast runs: the on-disk ones are off inside, since a graph compiled with
+    autocast's own kernels would otherwise be served to an emulated run, and the other way
+    round. Its in-process cache of compiled code is as blind, so a process runs all its bf16
+    updates emulated or none (``agents.loop.update_precision`` decides by the CPU)."""
 
     def __enter__(self) -> emulated_bf16_gemms:
         import torch._functorch.config
