@@ -65,8 +65,9 @@ def update_precision(device: str, precision: str) -> contextlib.AbstractContextM
     there took 14-19x fp32's time."""
     if precision != "bf16":
         return contextlib.nullcontext()
-    autocast = torch.autocast(device.split(":")[0], dtype=torch.bfloat16, cache_enabled=False)
-    if device.split(":")[0] != "cpu" or native_bf16(device):
+    kind = device.split(":")[0]
+    autocast = torch.autocast(kind, dtype=torch.bfloat16, cache_enabled=False)
+    if kind != "cpu" or native_bf16(device):
         return autocast
     return _Both(emulated_bf16_gemms(), autocast)
 
