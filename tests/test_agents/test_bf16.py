@@ -17,7 +17,7 @@ def bf16_steps(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a.float() - b.float()).abs() / (torch.exp2(torch.floor(torch.log2(a.float().abs().max())) - 7))
 
 
-def generator_inputs(shapes: list[tuple[int, ...]]) -> list[torch.Tensor]:
+def seeded_tensors(shapes: list[tuple[int, ...]]) -> list[torch.Tensor]:
     gen = torch.Generator().manual_seed(0)
     return [torch.randn(shape, generator=gen) for shape in shapes]
 
@@ -44,7 +44,7 @@ def output_and_gradients(op, inputs: list[torch.Tensor], autocast: bool = True) 
 @pytest.mark.parametrize("case", CASES)
 def test_emulated_products_and_their_gradients_are_autocasts_up_to_the_order_of_summation(case):
     op, shapes = CASES[case]
-    inputs = generator_inputs(shapes)
+    inputs = seeded_tensors(shapes)
     native = output_and_gradients(op, inputs)
     with emulated_bf16_gemms():
         emulated = output_and_gradients(op, inputs)
@@ -65,8 +65,8 @@ def test_emulated_products_and_their_gradients_are_autocasts_up_to_the_order_of_
 def test_compiled_emulated_products_round_as_eager_ones():
     """inductor keeps the bf16 rounding of an emulated product (an operator of its own): compiled
     and eager results part by float32 rounding, far less than bf16 and float32 results part."""
-    weights = [w.requires_grad_() for w in generator_inputs([(256, 11), (256,), (256, 256), (256,), (1, 256)])]
-    obs = generator_inputs([(64, 11)])[0]
+    weights = [w.requires_grad_() for w in seeded_tensors([(256, 11), (256,), (256, 256), (256,), (1, 256)])]
+    obs = seeded_tensors([(64, 11)])[0]
 
     def loss(x: torch.Tensor) -> torch.Tensor:
         h = F.relu(F.linear(x, weights[0], weights[1]))
@@ -83,7 +83,7 @@ def test_compiled_emulated_products_round_as_eager_ones():
 
 
 def test_update_precision_emulates_the_products_only_on_a_cpu_without_native_bf16(monkeypatch):
-    x, weight, bias = generator_inputs([(64, 256), (128, 256), (128,)])
+    x, weight, bias = seeded_tensors([(64, 256), (128, 256), (128,)])
     emulated = F.linear(x.bfloat16().float(), weight.bfloat16().float(), bias.bfloat16().float()).bfloat16()
     with torch.autocast("cpu", dtype=torch.bfloat16):
         autocasts = F.linear(x, weight, bias)
