@@ -17,6 +17,7 @@ autocast's own kernels.
 """
 from __future__ import annotations
 
+import contextlib
 import warnings
 from typing import Optional
 
@@ -128,18 +129,17 @@ class emulated_bf16_gemms:
         import torch._functorch.config
         import torch._inductor.config
 
-        self._library = torch.library.Library("aten", "IMPL")
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", "(?s).*Overriding a previously registered kernel")
-            for name, kernel in KERNELS.items():
-                self._library.impl(name, kernel, "AutocastCPU")
-        self._caches_off = [torch._inductor.config.patch(fx_graph_cache=False),
-                            torch._functorch.config.patch(enable_autograd_cache=False)]
-        for patch in self._caches_off:
-            patch.__enter__()
+        with contextlib.ExitStack() as stack:  # undone at once if a step here fails
+            library = torch.library.Library("aten", "IMPL")
+            stack.callback(library._destroy)
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", "(?s).*Overriding a previously registered kernel")
+                for name, kernel in KERNELS.items():
+                    library.impl(name, kernel, "AutocastCPU")
+            stack.enter_context(torch._inductor.config.patch(fx_graph_cache=False))
+            stack.enter_context(torch._functorch.config.patch(enable_autograd_cache=False))
+            self._stack = stack.pop_all()
         return self
 
     def __exit__(self, *exc) -> None:
-        for patch in reversed(self._caches_off):
-            patch.__exit__(*exc)
-        self._library._destroy()
+        self._stack.__exit__(*exc)
