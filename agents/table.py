@@ -86,9 +86,10 @@ a task's datasets stand for the other two). 100k gradient steps per run (the rel
 1M), learning-rate schedules spanning the run, an evaluation every 10k steps over 10 episodes and a
 final evaluation over 50 seeded episodes; seeds 0, 1, 2 per cell. Precision, one per method over
 all its cells: `recoil` in bf16 autocast with float32 value heads (issue 18: scores unchanged
-against fp32 on hopper), on cores with AMX, or on AVX2-only cores with emulated bf16 products
-(agents/bf16.py: the same arithmetic up to the order of float32 sums; a run's JSON says which in
-`bf16_products`, absent from the runs that finished before it, all on AMX cores); the others in
+against fp32 on hopper), in native bf16 kernels (AMX, or AVX-512-BF16) or, on AVX2-only cores,
+with emulated bf16 products (agents/bf16.py: the same arithmetic up to the order of float32 sums;
+a run's JSON says which in `bf16_products`, absent from the runs that finished before it, all on
+AMX cores); the others in
 fp32, chosen when autocast's own bf16 kernels on AVX2-only cores ran 14-19x slower than fp32
 (benchmarks/bench_precision.py). A cell whose mean curve is
 still rising at the last step (last evaluation above the one before by more than the seeds' std
