@@ -40,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--precision", default="fp32", choices=list(PRECISIONS),
-                        help="bf16 autocast of the updates (fast with AMX; see benchmarks/bench_agents.py); "
+                        help="bf16 autocast of the updates (fast with AMX or AVX-512-BF16; see "
+                             "benchmarks/bench_precision.py); "
                              "auto: bf16 where the CPU has native bf16 matmuls, else fp32")
     parser.add_argument("--compile", action="store_true",
                         help="torch.compile the algorithm's losses (recoil, bc, bc-all, iqlearn, smodice; see benchmarks/bench_agents.py)")
