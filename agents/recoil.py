@@ -215,11 +215,16 @@ class ReCOIL(Algorithm):
         """The Q of ReCOIL-Q (Eq. 14) as released (``update_q``): fixed targets in place of the
         reward, bounded as in LSIQ: expert pairs (rows ``n:``) -> 200, mixture pairs -> ``-2 + gamma V(s')``,
         terminal mixture pairs -> ``-2 + gamma * -200``. Summed over the twin critics."""
-        cfg = self.cfg
         q = self.critic(obs, actions)
+        target = self.mixture_q_target(v_next, terminals)
+        return (0.5 * (q[:, n:] - self.cfg.expert_q) ** 2 + 0.5 * (q[:, :n] - target) ** 2).mean(1).sum()
+
+    def mixture_q_target(self, v_next: torch.Tensor, terminals: torch.Tensor) -> torch.Tensor:
+        """Eq. 14's fixed target of a mixture pair as released: ``-2 + gamma V(s')``, and
+        ``-2 + gamma * -200`` where the pair ends its episode."""
+        cfg = self.cfg
         mask = 1.0 - terminals.float()
-        target = -cfg.reward_gap + cfg.gamma * (mask * v_next + (1 - mask) * -cfg.expert_q)
-        return (0.5 * (q[:, n:] - cfg.expert_q) ** 2 + 0.5 * (q[:, :n] - target) ** 2).mean(1).sum()
+        return -cfg.reward_gap + cfg.gamma * (mask * v_next + (1 - mask) * -cfg.expert_q)
 
     def update(self, batch: dict, train_policy: bool = True) -> dict[str, torch.Tensor]:
         """One released update: V, actor, Q, Polyak. ``train_policy=False`` skips the actor step:

@@ -5,7 +5,10 @@ only as far as the weights single out the expert's transitions inside it; ORIL's
 TD3+BC on a critic (built on a discriminator's reward for ORIL, a classifier of reaching expert
 states for RCE), so they can only as far as that critic does:
 
-- recoil: the AWR weights ``w = min(exp(3 (min Q' - V)), 100)`` (``ReCOIL.advantage_weights``);
+- recoil: the AWR weights ``w = min(exp(3 (min Q' - V)), 100)`` (``ReCOIL.advantage_weights``),
+  and their parts: ``min Q'`` at the data's action, ``V(s)``, and the fixed target ``-2 +
+  gamma V(s')`` that Q regresses onto on a mixture pair (``ReCOIL.mixture_q_target``; Q is
+  regressed onto 200 on the expert split's pairs);
 - smodice: the importance weights ``w = exp(e)``, ``e = r + gamma V(s') - V(s)`` with the frozen
   discriminator's reward ``r`` (``SMODICE.importance_weights``), uncapped; that reward is split
   by provenance too, since it is what tells the two kinds of state apart;
@@ -22,12 +25,13 @@ weights: mean and median weight, the fraction at the cap (recoil), and the exper
 share of the total weight against their share of the data; then the median and fraction capped
 by the transitions' step within their episode (the first 50 steps are where random and expert
 states overlap: a random hopper episode lasts about 22 steps), and the two groups' histograms
-of ``log w``. For oril and rce: each quantity's mean and median by provenance, and the
-histograms of ``Q``.
+of ``log w``. For the other quantities (recoil's parts of its weights, oril's and rce's
+columns): their mean and median by provenance; for oril and rce, the histograms of ``Q``.
 
     python benchmarks/by_provenance.py --run runs/sweep/recoil/halfcheetah-random+expert/seed0-100000-bf16-compiled
 
-Writes ``<out>/<dataset>-<run>.{json,png}`` (default ``results/by_provenance/<algorithm>``).
+Writes ``<out>/<dataset>-<run>.{json,png}`` (default ``results/by_provenance/<algorithm>``), with
+``-at<step>`` after ``<run>`` for a run's checkpoint before its last step.
 """
 from __future__ import annotations
 
@@ -49,9 +53,11 @@ CHUNK_KEYS = ("observations", "actions", "next_observations", "terminals")
 
 
 def recoil_weights(learner: Learner, chunk: dict) -> dict[str, torch.Tensor]:
-    obs = chunk["observations"]
-    _, weights = learner.algorithm.advantage_weights(obs, learner.algorithm.target_q(obs, chunk["actions"]), len(obs))
-    return {"weight": weights}
+    recoil, obs = learner.algorithm, chunk["observations"]
+    q = recoil.target_q(obs, chunk["actions"])
+    v, weights = recoil.advantage_weights(obs, q, len(obs))
+    td_target = recoil.mixture_q_target(recoil.value(chunk["next_observations"]), chunk["terminals"])
+    return {"weight": weights, "q": q, "v": v, "td_target": td_target}
 
 
 def smodice_weights(learner: Learner, chunk: dict) -> dict[str, torch.Tensor]:
@@ -179,11 +185,13 @@ def main() -> None:
             report |= summary(columns["weight"], is_expert, steps, spec["cap"])
         if "reward" in columns:
             report["discriminator_reward"] = reward_summary(columns["reward"], is_expert)
-        for key in ("q", "action_error"):
+        for key in ("q", "v", "td_target", "action_error"):
             if key in columns:
                 report[key] = mean_median(columns[key], is_expert)
         out = args.out or RESULTS / "by_provenance" / spec["algorithm"]
-        stem = f"{spec['dataset']}-{run.name}"
+        # a running run's reading keeps its step, so that the finished run's does not replace it
+        at_step = "" if spec["checkpoint_step"] == spec["steps"] else f"-at{spec['checkpoint_step']}"
+        stem = f"{spec['dataset']}-{run.name}{at_step}"
         with atomic_file(out / f"{stem}.json") as tmp:
             tmp.write_text(json.dumps(report, indent=1) + "\n")
         if "weight" in columns:

@@ -12,8 +12,8 @@ import torch
 from agents import train
 from agents.discriminator import Discriminator, DiscriminatorOptions
 from agents.networks import TwinQ, ValueNet
-from agents.recoil import (DATASET_SETTINGS, RULE_ORDER, TASK_SETTINGS, ReCOIL, critic_diverged,
-                           judge_critic_run)
+from agents.recoil import (DATASET_SETTINGS, RULE_ORDER, TASK_SETTINGS, ReCOIL, ReCOILConfig,
+                           critic_diverged, judge_critic_run)
 from imitate_data import parse_dataset_name
 
 SETTINGS_RESULTS = Path(__file__).resolve().parents[2] / "results" / "recoil_settings"
@@ -114,6 +114,23 @@ def test_the_settings_in_code_are_the_rules_choices_in_the_committed_results():
             assert DATASET_SETTINGS.get(dataset) == setting, dataset
         else:  # still being tried, or nothing passed: the task's setting stands
             assert dataset not in DATASET_SETTINGS, (dataset, outcome)
+
+
+def test_critic_targets_are_the_released_fixed_ones():
+    """Eq. 14 as released: 200 on expert pairs, -2 + 0.99 V(s') on mixture pairs, and
+    -2 + 0.99 * -200 = -200 on a mixture pair that ends its episode; the loss is 0 at them."""
+    recoil = ReCOIL(3, 2, ReCOILConfig(), total_steps=10)
+    v_next, terminals = torch.tensor([10.0, -50.0, 10.0]), torch.tensor([0.0, 0.0, 1.0])
+    target = recoil.mixture_q_target(v_next, terminals)
+    torch.testing.assert_close(target, torch.tensor([7.9, -51.5, -200.0]))
+    q = torch.cat([target, torch.full((3,), 200.0)]).expand(2, 6)  # twin critics, mixture then expert rows
+    recoil.critic = lambda obs, actions: q
+    obs, actions = torch.zeros(6, 3), torch.zeros(6, 2)
+    assert recoil.critic_loss(obs, actions, v_next, terminals, 3) == 0
+    # one unit more of V(s') moves the two non-terminal targets by 0.99: 0.5 x 0.99^2 on each,
+    # averaged over the three (mixture, expert) row pairs and summed over the twin critics
+    torch.testing.assert_close(recoil.critic_loss(obs, actions, v_next + 1.0, terminals, 3),
+                               torch.tensor(2 * (2 * 0.5 * 0.99 ** 2) / 3))
 
 
 def test_task_then_dataset_settings_apply_and_user_options_win(small_dataset, monkeypatch):
