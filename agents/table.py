@@ -412,10 +412,11 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
               for line in finding(f"{d}, {a}: {against_paper(a, d, group)}.",
                                   checks.get(finding_key(group[0]), "Not checked yet."))] or ["- none"]
     # A finding also documents a cell within the paper's error bars (a diverging critic, a
-    # swinging curve); listing it keeps no section of the findings out of the table.
+    # swinging curve); listing it keeps no section of the findings out of the table. A twin's
+    # row shows its runs' cell, whose finding is listed there once.
     apart_cells = {(a, d) for a, d, _ in apart}
     others = [(a, d, group, checks[finding_key(group[0])]) for a, d, group in with_results
-              if (a, d) not in apart_cells and finding_key(group[0]) in checks]
+              if (a, d) not in apart_cells and (a, d) not in shared and finding_key(group[0]) in checks]
     lines += ["", "## Other cells checked", "",
               "Cells within both error bars of the paper, or without a paper number, whose runs were checked all the "
               f"same ({checks_file}):", ""]

@@ -68,6 +68,14 @@ def test_runs_that_read_the_expert_split_only_stand_for_their_task_s_other_datas
     assert "| recoil (bf16, compiled) | 3 | 1.00 | 3600, 3600 | 36 (36 runs) |" in budget_rows
 
 
+def test_the_finding_on_runs_that_stand_for_twins_is_listed_once():
+    runs = [result(s, [10, 20 + s], algorithm="ivlearn") for s in range(3)]
+    notes = {"checks": {"ivlearn/hopper-random+expert": "At the level of bc."}}
+    checked = markdown(runs, 20_000, notes=notes).split("## Other cells checked")[1]
+    assert checked.count("At the level of bc.") == 1
+    assert "- hopper-random+expert, ivlearn (bf16, compiled): 21.0 ± 0.8.\n  At the level of bc." in checked
+
+
 def test_the_table_lists_the_extensions_and_pairs_the_paper_with_our_label():
     runs = [result(s, [10, 20, 30 + s]) for s in range(3)]
     md = markdown(runs, 30_000, datasets=["hopper-random+expert"])
