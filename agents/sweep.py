@@ -189,6 +189,21 @@ def trained_state(run: Run, dataset) -> dict:
     return state
 
 
+def restore(run_dir: Path) -> tuple[dict, dict, Learner]:
+    """A run folder's spec (``run.json``), its checkpoint (``trained_state``'s checks) and the
+    learner rebuilt as the run built it (its config and precision) with the trained weights: what
+    an analysis of a finished or running run reads."""
+    spec = json.loads((Path(run_dir) / "run.json").read_text())
+    dataset = load_dataset(spec["dataset"], sizes=DatasetSizes(**spec["sizes"]) if spec.get("sizes") else DatasetSizes())
+    checkpoint = Path(run_dir) / "checkpoint.pt"
+    state = checkpoints.load(checkpoint)
+    checkpoints.check_dataset(checkpoint, state, dataset)
+    learner = Learner.build(spec["algorithm"], dataset, steps=spec["steps"], seed=spec["seed"],
+                            precision=state["precision"], **state["config"])
+    learner.algorithm.load_state_dict(state["algorithm"])
+    return spec, state, learner
+
+
 def final_evaluation(run: Run, dataset, state: dict, episodes: int, seed_base: int = FINAL_SEED_BASE) -> np.ndarray:
     """Returns of the policy in the run's checkpointed ``state`` (``trained_state``) over ``episodes``
     seeded episodes, with the loop's own ``evaluate`` and the algorithm rebuilt as ``train`` builds it."""

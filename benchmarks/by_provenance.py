@@ -43,9 +43,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from agents import checkpoint as checkpoints
 from agents.loop import Learner
-from imitate_data import atomic_file, load_dataset
+from agents.sweep import restore
+from imitate_data import atomic_file
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 EPISODE_STEP_BANDS = ((0, 50), (50, 200), (200, 1000))  # the start, where random and expert states overlap
@@ -84,14 +84,11 @@ VALUE_LABELS = {"oril": "Q(s, a) of the first critic at the data's action",
 def mixture_columns(run: Path, chunk: int = 65_536) -> tuple[dict, dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """The run's spec, its columns (``COLUMNS``) on every mixture transition, the transitions'
     provenance and their step within their episode."""
-    spec = json.loads((run / "run.json").read_text())
-    if spec["algorithm"] not in COLUMNS:
-        raise SystemExit(f"{run} is a {spec['algorithm']} run; this reads runs of {', '.join(COLUMNS)}")
-    dataset = load_dataset(spec["dataset"])
-    state = checkpoints.load(run / "checkpoint.pt")
-    checkpoints.check_dataset(run / "checkpoint.pt", state, dataset)
-    learner = Learner.build(spec["algorithm"], dataset, steps=spec["steps"], precision=state["precision"], **state["config"])
-    learner.algorithm.load_state_dict(state["algorithm"])
+    algorithm = json.loads((run / "run.json").read_text())["algorithm"]
+    if algorithm not in COLUMNS:
+        raise SystemExit(f"{run} is a {algorithm} run; this reads runs of {', '.join(COLUMNS)}")
+    spec, state, learner = restore(run)
+    dataset = learner.dataset
     # The mixture's own transitions lead the prepared split; the absorbing loops come after them.
     n = len(dataset.offline.rewards)
     offline = learner.data.offline

@@ -18,7 +18,8 @@ import imitate_data
 from agents import ALGORITHMS
 from agents.loop import EVAL_SEED_BASE
 from agents.checkpoint import CheckpointError
-from agents.sweep import execute, final_evaluation, main, plan, run_sweep, trained_state, unfinished, write_json
+from agents.sweep import (FINAL_SEED_BASE, execute, final_evaluation, main, plan, restore, run_sweep, trained_state,
+                          unfinished, write_json)
 from agents.table import paper_scores
 from helpers import SMALL
 from imitate_data import list_datasets
@@ -121,6 +122,15 @@ def test_the_final_evaluation_rebuilds_the_trained_policy(whole, small_dataset):
     returns = final_evaluation(run, small_dataset, trained_state(run, small_dataset), run.eval_episodes,
                                seed_base=EVAL_SEED_BASE)
     assert returns.mean() == read(run)["evaluations"][-1]["return_mean"]
+
+
+def test_a_run_folder_restores_the_learner_it_trained(whole):
+    _, runs = whole
+    run = runs[1]  # standardised observations: the restored data path must be the run's
+    spec, state, learner = restore(run.run_dir)
+    assert spec == run.spec() and state["step"] == STEPS
+    returns = learner.evaluate(run.final_episodes, seed_base=FINAL_SEED_BASE)
+    assert returns.tolist() == read(run)["final_evaluation"]["returns"]
 
 
 def test_a_damaged_checkpoint_is_refused_before_a_run_resumes_from_it(whole, tmp_path):
