@@ -71,6 +71,14 @@ class Run:
     runs_root: Path = RUNS_ROOT
     results_root: Path = RESULTS_ROOT
 
+    @classmethod
+    def from_folder(cls, run_dir: Path) -> Run:
+        """The run whose folder (``run_dir``) holds its spec (``run.json``): its runs root is
+        three levels up, ``<runs_root>/<algorithm>/<dataset_key>/<stem>``."""
+        spec = json.loads((Path(run_dir) / "run.json").read_text())
+        sizes = spec.pop("sizes")  # None: the protocol's sizes
+        return cls(**spec, sizes=DatasetSizes(**sizes) if sizes else DatasetSizes(), runs_root=Path(run_dir).parents[2])
+
     @property
     def dataset_key(self) -> str:
         """The dataset's folder name: a non-canonical size (a test or benchmark variant) gets its
@@ -189,28 +197,29 @@ def trained_state(run: Run, dataset) -> dict:
     return state
 
 
-def restore(run_dir: Path) -> tuple[dict, dict, Learner]:
-    """A run folder's spec (``run.json``), its checkpoint (``trained_state``'s checks) and the
-    learner rebuilt as the run built it (its config and precision) with the trained weights: what
-    an analysis of a finished or running run reads."""
-    spec = json.loads((Path(run_dir) / "run.json").read_text())
-    dataset = load_dataset(spec["dataset"], sizes=DatasetSizes(**spec["sizes"]) if spec.get("sizes") else DatasetSizes())
-    checkpoint = Path(run_dir) / "checkpoint.pt"
-    state = checkpoints.load(checkpoint)
-    checkpoints.check_dataset(checkpoint, state, dataset)
-    learner = Learner.build(spec["algorithm"], dataset, steps=spec["steps"], seed=spec["seed"],
-                            precision=state["precision"], **state["config"])
+def trained_learner(run: Run, dataset, state: dict) -> Learner:
+    """The learner of the run's checkpointed ``state`` (``trained_state``), rebuilt as ``train``
+    builds it (the config as trained: dataset defaults and --set included; its precision) with
+    the trained weights."""
+    learner = Learner.build(run.algorithm, dataset, steps=run.steps, seed=run.seed, precision=state["precision"],
+                            **state["config"])
     learner.algorithm.load_state_dict(state["algorithm"])
-    return spec, state, learner
+    return learner
+
+
+def restore(run: Run) -> tuple[dict, Learner]:
+    """The run's checked checkpoint (``trained_state``) and its learner (``trained_learner``):
+    what an analysis of a finished or running run reads (``Run.from_folder`` gives the run)."""
+    dataset = load_dataset(run.dataset, sizes=run.sizes)
+    state = trained_state(run, dataset)
+    return state, trained_learner(run, dataset, state)
 
 
 def final_evaluation(run: Run, dataset, state: dict, episodes: int, seed_base: int = FINAL_SEED_BASE) -> np.ndarray:
     """Returns of the policy in the run's checkpointed ``state`` (``trained_state``) over ``episodes``
     seeded episodes, with the loop's own ``evaluate`` and the algorithm rebuilt as ``train`` builds it."""
-    # the config as trained (dataset defaults and --set included); deterministic actions draw no random numbers
-    learner = Learner.build(run.algorithm, dataset, steps=run.steps, seed=run.seed, **state["config"])
-    learner.algorithm.load_state_dict(state["algorithm"])
-    return learner.evaluate(episodes, seed_base=seed_base)
+    # deterministic actions draw no random numbers
+    return trained_learner(run, dataset, state).evaluate(episodes, seed_base=seed_base)
 
 
 def execute(run: Run) -> dict:

@@ -18,6 +18,7 @@ Writes ``<out>/<dataset>-<run>-margin.json`` (default ``results/actor_margin/<al
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -25,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from agents.sweep import FINAL_SEED_BASE, restore
+from agents.sweep import FINAL_SEED_BASE, Run, restore
 from imitate_data import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
@@ -38,8 +39,9 @@ def acting_network(algorithm) -> torch.nn.Module:
 
 
 def perturbed_returns(run: Path, scales: tuple[float, ...], draws: int, episodes: int) -> dict:
-    spec, state, learner = restore(run)
-    result_path = RESULTS / "runs" / spec["algorithm"] / run.parent.name / f"{run.name}.json"
+    sweep_run = dataclasses.replace(Run.from_folder(run), results_root=RESULTS / "runs")
+    state, learner = restore(sweep_run)
+    spec, result_path = sweep_run.spec(), sweep_run.result_path
     policy = acting_network(learner.algorithm)
     trained = {name: p.detach().clone() for name, p in policy.named_parameters()}
     rows = []

@@ -44,7 +44,7 @@ import torch
 from tqdm import tqdm
 
 from agents.loop import Learner
-from agents.sweep import restore
+from agents.sweep import Run, restore
 from imitate_data import atomic_file
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
@@ -84,11 +84,11 @@ VALUE_LABELS = {"oril": "Q(s, a) of the first critic at the data's action",
 def mixture_columns(run: Path, chunk: int = 65_536) -> tuple[dict, dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """The run's spec, its columns (``COLUMNS``) on every mixture transition, the transitions'
     provenance and their step within their episode."""
-    algorithm = json.loads((run / "run.json").read_text())["algorithm"]
-    if algorithm not in COLUMNS:
-        raise SystemExit(f"{run} is a {algorithm} run; this reads runs of {', '.join(COLUMNS)}")
-    spec, state, learner = restore(run)
-    dataset = learner.dataset
+    sweep_run = Run.from_folder(run)
+    if sweep_run.algorithm not in COLUMNS:
+        raise SystemExit(f"{run} is a {sweep_run.algorithm} run; this reads runs of {', '.join(COLUMNS)}")
+    state, learner = restore(sweep_run)
+    spec, dataset = sweep_run.spec(), learner.dataset
     # The mixture's own transitions lead the prepared split; the absorbing loops come after them.
     n = len(dataset.offline.rewards)
     offline = learner.data.offline

@@ -18,8 +18,8 @@ import imitate_data
 from agents import ALGORITHMS
 from agents.loop import EVAL_SEED_BASE
 from agents.checkpoint import CheckpointError
-from agents.sweep import (FINAL_SEED_BASE, execute, final_evaluation, main, plan, restore, run_sweep, trained_state,
-                          unfinished, write_json)
+from agents.sweep import (FINAL_SEED_BASE, Run, execute, final_evaluation, main, plan, restore, run_sweep,
+                          trained_state, unfinished, write_json)
 from agents.table import paper_scores
 from helpers import SMALL
 from imitate_data import list_datasets
@@ -127,8 +127,10 @@ def test_the_final_evaluation_rebuilds_the_trained_policy(whole, small_dataset):
 def test_a_run_folder_restores_the_learner_it_trained(whole):
     _, runs = whole
     run = runs[1]  # standardised observations: the restored data path must be the run's
-    spec, state, learner = restore(run.run_dir)
-    assert spec == run.spec() and state["step"] == STEPS
+    restored = Run.from_folder(run.run_dir)
+    assert restored.spec() == run.spec() and restored.run_dir == run.run_dir
+    state, learner = restore(restored)
+    assert state["step"] == STEPS
     returns = learner.evaluate(run.final_episodes, seed_base=FINAL_SEED_BASE)
     assert returns.tolist() == read(run)["final_evaluation"]["returns"]
 
