@@ -210,6 +210,16 @@ class ReCOIL(Algorithm):
         """Advantage-weighted BC, ``-E[w log pi(a|s)]`` (Eq. 45's weighted BC with AWR's weights)."""
         return weighted_log_likelihood_loss(self.policy, obs, actions, weights)
 
+    def policy_step(self, obs: torch.Tensor, actions: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """One actor step on the mixture pairs' ``policy_loss`` and one step of its cosine schedule;
+        returns the loss."""
+        loss_pi = self.policy_loss(obs, actions, weights)
+        self.policy_opt.zero_grad(set_to_none=True)
+        loss_pi.backward()
+        self.policy_opt.step()
+        self.policy_schedule.step()
+        return loss_pi
+
     def critic_loss(self, obs: torch.Tensor, actions: torch.Tensor, v_next: torch.Tensor, terminals: torch.Tensor,
                     n: int) -> torch.Tensor:
         """The Q of ReCOIL-Q (Eq. 14) as released (``update_q``): fixed targets in place of the
@@ -243,13 +253,7 @@ class ReCOIL(Algorithm):
 
         v_new, weights = self.advantage_weights(torch.cat([obs, mix["next_observations"]]), q_target, n)
         v_next = v_new[2 * n:]
-        loss_pi = torch.zeros(())
-        if train_policy:
-            loss_pi = self.policy_loss(obs[:n], actions[:n], weights)
-            self.policy_opt.zero_grad(set_to_none=True)
-            loss_pi.backward()
-            self.policy_opt.step()
-            self.policy_schedule.step()
+        loss_pi = self.policy_step(obs[:n], actions[:n], weights) if train_policy else torch.zeros(())
 
         loss_q = self.critic_loss(obs, actions, v_next, mix["terminals"], n)
         self.critic_opt.zero_grad(set_to_none=True)
