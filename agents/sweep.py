@@ -189,9 +189,10 @@ def _report_progress(run: Run, after_step: int, stop: threading.Event, every: fl
                       f"(D4RL {float(row['d4rl_normalized_score']):.1f})", flush=True)
 
 
-def trained_state(run: Run, dataset) -> dict:
-    """The run's checkpoint, checked (container, digest, and that it was trained on ``dataset``)."""
-    checkpoint = run.run_dir / "checkpoint.pt"
+def trained_state(run: Run, dataset, checkpoint: Path | None = None) -> dict:
+    """The run's checkpoint (or ``checkpoint``, a copy of an earlier one), checked (container,
+    digest, and that it was trained on ``dataset``)."""
+    checkpoint = checkpoint or run.run_dir / "checkpoint.pt"
     state = checkpoints.load(checkpoint)
     checkpoints.check_dataset(checkpoint, state, dataset)
     return state

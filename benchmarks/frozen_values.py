@@ -28,9 +28,8 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from agents import checkpoint as checkpoints
 from agents.loop import Learner
-from agents.sweep import Run, trained_learner
+from agents.sweep import Run, trained_learner, trained_state
 from imitate_data import atomic_write_text, load_dataset
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
@@ -53,8 +52,7 @@ def frozen_values_update(learner: Learner) -> None:
 def go_on(run: Run, checkpoint: Path, steps: int, eval_every: int, mode: str) -> tuple[int, list[dict]]:
     """The checkpoint's step and the evaluations of ``steps`` more updates from it in ``mode``."""
     dataset = load_dataset(run.dataset, sizes=run.sizes, build=False, progress=False)
-    state = checkpoints.load(checkpoint)
-    checkpoints.check_dataset(checkpoint, state, dataset)
+    state = trained_state(run, dataset, checkpoint)
     if state["name"] != "recoil" or state["seed"] != run.seed:
         raise SystemExit(f"{checkpoint} is a {state['name']} checkpoint of seed {state['seed']}, "
                          f"not of {run.label}")
