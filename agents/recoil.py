@@ -137,7 +137,11 @@ class ReCOILConfig:
     reward_gap: float = option(2.0, **NON_NEGATIVE)  # mixture pairs: -2 + gamma mask V(s'); terminal: -200
     gamma: float = option(0.99, **DISCOUNT)
     tau: float = option(0.005, **POLYAK)
-    lr: float = option(3e-4, **LR)  # actor lr decays to 0 on a cosine schedule over the run
+    lr: float = option(3e-4, **LR)
+    # The actor's lr decays to 0 on a cosine over this many updates, then stays at 0: the
+    # released run's length (learner_imitate.py's decay over max_steps = 1M), whatever this run's
+    # length, so a run of N steps is the first N steps of the released run.
+    actor_decay_steps: int = option(1_000_000, ge=1, le=1 << 40)
     batch_size: int = option(1024, **BATCH)
     hidden: int = option(256, **WIDTH)
 
@@ -174,7 +178,7 @@ class ReCOIL(Algorithm):
         self.value_opt = adam(self.value.parameters(), lr=cfg.lr)
         self.critic_opt = adam(self.critic.parameters(), lr=cfg.lr)
         self.policy_opt = adam(self.policy.parameters(), lr=cfg.lr)
-        self.policy_schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.policy_opt, max(total_steps, 1))
+        self.policy_schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.policy_opt, cfg.actor_decay_steps)
         self.batch_sizes = {"offline": cfg.batch_size, "expert": cfg.batch_size}
 
     @classmethod
@@ -211,13 +215,15 @@ class ReCOIL(Algorithm):
         return weighted_log_likelihood_loss(self.policy, obs, actions, weights)
 
     def policy_step(self, obs: torch.Tensor, actions: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """One actor step on the mixture pairs' ``policy_loss`` and one step of its cosine schedule;
+        """One actor step on the mixture pairs' ``policy_loss`` and one step of its cosine schedule
+        (held at 0 past ``actor_decay_steps``, as optax's cosine decay; torch's would rise again);
         returns the loss."""
         loss_pi = self.policy_loss(obs, actions, weights)
         self.policy_opt.zero_grad(set_to_none=True)
         loss_pi.backward()
         self.policy_opt.step()
-        self.policy_schedule.step()
+        if self.policy_schedule.last_epoch < self.cfg.actor_decay_steps:
+            self.policy_schedule.step()
         return loss_pi
 
     def critic_loss(self, obs: torch.Tensor, actions: torch.Tensor, v_next: torch.Tensor, terminals: torch.Tensor,

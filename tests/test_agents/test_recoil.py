@@ -165,3 +165,28 @@ def test_diagnostics_are_logged_and_drawn(small_dataset, tmp_path):
     from PIL import Image
 
     assert Image.open(tmp_path / "curve.png").size[0] >= 900  # the second panel is there
+
+
+def test_a_short_run_is_the_first_steps_of_a_longer_one(small_dataset, tmp_path):
+    """The actor's schedule spans the released 1M updates whatever ``steps`` is: a compiled 2k-step
+    run logs exactly the first 2k steps of a 4k-step run, and resuming the 2k run with
+    ``steps=4000`` continues that same run."""
+    kwargs = dict(seed=3, eval_every=500, eval_episodes=1, progress=False, batch_size=64, compile=True)
+    short = train("recoil", small_dataset, steps=2000, out_dir=tmp_path / "run", **kwargs)
+    long = train("recoil", small_dataset, steps=4000, **kwargs)
+    assert [row["step"] for row in short] == [500, 1000, 1500, 2000]
+    assert short == long[:4]
+    resumed = train("recoil", small_dataset, steps=4000, out_dir=tmp_path / "run", resume=True, **kwargs)
+    assert resumed == long
+
+
+def test_the_actor_schedule_is_the_released_cosine_and_holds_at_zero_after_it(small_dataset):
+    agent = ReCOIL(11, 3, ReCOILConfig(actor_decay_steps=4, batch_size=8), total_steps=100)
+    obs, actions, weights = torch.zeros(8, 11), torch.zeros(8, 3), torch.ones(8)
+    rates = []
+    for _ in range(7):
+        rates.append(agent.policy_opt.param_groups[0]["lr"])
+        agent.policy_step(obs, actions, weights)
+    expected = [3e-4 * 0.5 * (1 + math.cos(math.pi * min(t, 4) / 4)) for t in range(7)]
+    assert rates == pytest.approx(expected, abs=1e-12)
+    assert ReCOILConfig().actor_decay_steps == 1_000_000  # learner_imitate.py: decay over max_steps
