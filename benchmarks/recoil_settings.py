@@ -3,16 +3,21 @@
     python benchmarks/recoil_settings.py --tasks hopper halfcheetah walker2d ant [--steps 100000]
     python benchmarks/recoil_settings.py --datasets walker2d-medium+expert
 
-The released README's rule: raise the V loss temperature through 2.5, 5, 10, 20 until the Q
-functions stop diverging. V and Q never read the policy, so ``ReCOIL.update(train_policy=False)``
-follows the V/Q trajectory of a full run, and no evaluation return is ever looked at. For each
-dataset (``--tasks`` names ``<task>-random+expert``, where ``agents.recoil.TASK_SETTINGS`` was
-chosen; ``--datasets`` any other, for a cell whose Table 1 critics diverged under its task's
-setting), seed 0, settings are tried in the order layernorm off, then on (only where no
-temperature passes without it), temperatures ascending; a setting stops at the first record
-where ``agents.recoil.critic_diverged`` fails, and the first that holds for ``--steps`` updates
-is the dataset's choice. Records every ``--record-every`` updates: the mean
-critic loss over the interval and the largest max |Q| of the target twin on any batch in it.
+The released rule: start from the temperature flag's default, 1.0, and raise it through 2.5, 5,
+10, 20 (the README's ladder) until the Q functions stop diverging. V and Q never read the policy,
+so ``ReCOIL.update(train_policy=False)`` follows the V/Q trajectory of a full run, and no
+evaluation return is ever looked at. For each dataset (``--tasks`` names ``<task>-random+expert``,
+where ``agents.recoil.TASK_SETTINGS`` was chosen; ``--datasets`` any other, for a cell whose
+Table 1 critics diverged under its task's setting), seed 0, settings are tried in the order
+layernorm off, then on (only where no temperature passes without it), temperatures ascending.
+Each setting runs all ``--steps`` updates (only a max |Q| that is no longer finite stops it
+early) and is then judged by ``agents.recoil.critic_diverged`` on its records, so that a Q that
+overshoots and settles passes and one that keeps rising fails; the first that holds is the
+dataset's choice. Records every ``--record-every`` updates: the mean critic loss over the
+interval and the largest max |Q| of the target twin on any batch in it, and, as evidence beside
+the rule (it never reads them), the AWR weights' interval means (their mean and the fraction at
+the cap) and, on a fixed probe of offline transitions, the fraction of the policy's weight that
+falls on the expert's transitions (provenance read for this record only).
 
 Each setting is a resumable unit (checkpoint under runs/recoil_settings/, result JSON under
 results/recoil_settings/<dataset>/): rerunning the command continues where it stopped. Writes
@@ -31,13 +36,14 @@ import torch
 from tqdm import tqdm
 
 from agents.loop import Learner
-from agents.recoil import RULE_ORDER, ReCOIL, critic_diverged, critic_warmup, judge_critic_run
+from agents.recoil import RULE_ORDER, ReCOIL, critic_diverged, critic_not_finite, critic_warmup, judge_critic_run
 from agents.sweep import write_json
 from imitate_data import atomic_torch_save, list_datasets, load_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results" / "recoil_settings"
 RUNS = ROOT / "runs" / "recoil_settings"
+PROBE_SIZE = 16_384  # offline transitions on which the expert's share of the policy weight is read
 
 
 def setting_name(temperature: float, layernorm: bool) -> str:
@@ -46,6 +52,24 @@ def setting_name(temperature: float, layernorm: bool) -> str:
 
 def result_path(dataset: str, temperature: float, layernorm: bool) -> Path:
     return RESULTS / dataset / f"{setting_name(temperature, layernorm)}.json"
+
+
+def probe_indices(learner: Learner) -> torch.Tensor:
+    """A fixed sample of offline transitions, drawn apart from the training generator."""
+    generator = torch.Generator().manual_seed(PROBE_SIZE)
+    return torch.randint(0, len(learner.data.offline), (PROBE_SIZE,), generator=generator)
+
+
+@torch.no_grad()
+def expert_weight_share(learner: Learner, idx: torch.Tensor, is_expert: torch.Tensor) -> float:
+    """The fraction of the AWR weight ``min(exp(3 (min Q' - V)), 100)`` on the probe's transitions
+    that falls on the expert's (``is_expert``: provenance, read here as evidence only)."""
+    agent, offline = learner.algorithm, learner.data.offline
+    obs, actions = offline.observations.index_select(0, idx), offline.actions.index_select(0, idx)
+    with learner.autocast:  # the modules themselves: the compiled methods keep their batch shapes
+        advantage = agent.critic_target(obs, actions).min(0).values.float() - agent.value(obs).float()
+    weights = torch.exp(agent.cfg.awr_temperature * advantage).clamp(max=agent.cfg.awr_max_weight)
+    return float((weights * is_expert).sum() / weights.sum())
 
 
 def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: int, record_every: int,
@@ -66,7 +90,10 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
     learner = Learner.build("recoil", dataset, steps=steps, seed=seed, precision=precision,
                             **dataclasses.asdict(ReCOIL.Config(temperature=temperature, layernorm=layernorm)))
     agent, cfg, generator = learner.algorithm, learner.config, learner.generator
-    records = {"step": [], "critic_loss": [], "q_max_abs": [], "value_loss": [], "v_mean": [], "q_expert_mean": []}
+    records = {"step": [], "critic_loss": [], "q_max_abs": [], "value_loss": [], "v_mean": [], "q_expert_mean": [],
+               "awr_weight_mean": [], "awr_weight_capped": [], "expert_weight_share": []}
+    probe = probe_indices(learner)
+    probe_is_expert = torch.as_tensor(dataset.offline.is_expert)[probe].float()
     step = 0
     if checkpoint.exists():
         state = torch.load(checkpoint, weights_only=True)
@@ -76,11 +103,11 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
         step, records = state["step"], state["records"]
     learner.compile()  # as train(compile=True), the setting of the Table 1 runs
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
-    warmup = critic_warmup(cfg.gamma, cfg.tau)
-    reason = critic_diverged(records["step"], records["q_max_abs"], records["critic_loss"], cfg.expert_q, warmup)
+    reason = critic_not_finite(records["step"], records["q_max_abs"])
     bar = tqdm(total=steps, initial=step, desc=f"{dataset_name} {name}", dynamic_ncols=True)
     while step < steps and reason is None:
-        sums = {k: 0.0 for k in ("critic_loss", "value_loss", "v_mean", "q_expert_mean")}
+        sums = {k: 0.0 for k in ("critic_loss", "value_loss", "v_mean", "q_expert_mean", "awr_weight_mean",
+                                 "awr_weight_capped")}
         q_max = 0.0
         for _ in range(record_every):
             logs = learner.update(train_policy=False)
@@ -94,14 +121,19 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
         records["q_max_abs"].append(q_max)
         for k, total in sums.items():
             records[k].append(total / record_every)
-        reason = critic_diverged(records["step"], records["q_max_abs"], records["critic_loss"], cfg.expert_q, warmup)
+        records["expert_weight_share"].append(expert_weight_share(learner, probe, probe_is_expert))
+        reason = critic_not_finite(records["step"], records["q_max_abs"])
         bar.set_postfix(q_max=f"{q_max:.0f}", loss=f"{records['critic_loss'][-1]:.3g}")
         atomic_torch_save({"algorithm": agent.state_dict(), "generator": generator.get_state(),
                            "torch_rng": torch.get_rng_state(), "step": step, "records": records}, checkpoint)
     bar.close()
+    if reason is None:
+        reason = critic_diverged(records["step"], records["q_max_abs"], records["critic_loss"], cfg.expert_q,
+                                 critic_warmup(cfg.gamma, cfg.tau))
     result = {"task": dataset.composition.task, "dataset": dataset.name, "temperature": temperature,
               "layernorm": layernorm, "seed": seed, "precision": precision, "steps": steps,
-              "record_every": record_every, "passed": reason is None, "reason": reason, "records": records}
+              "record_every": record_every, "probe_expert_fraction": float(probe_is_expert.mean()),
+              "passed": reason is None, "reason": reason, "records": records}
     write_json(result, path)
     return result
 
@@ -169,19 +201,25 @@ def _outcome(result: dict) -> str:
 def write_table(choices: dict[str, Choice], command: str) -> None:
     lines = ["# recoil: settings by the divergence rule (critic-only runs)", "",
              f"Command: `{command}`", "",
-             "Rule (`agents.recoil.critic_diverged`, checked at every record): max |Q| of the target twin stays "
-             "finite; the critic loss does not grow tenfold over the last half; after the warm-up of "
-             "1 / ((1 - gamma) tau) = 20k updates, max |Q| stays under 10 x 200 and, once the half-way record is past the "
-             "warm-up too, is not above 1.1 x 200 while up over 1.25x on the half-way record. Settings tried in order (layernorm off "
-             "first, temperatures 2.5, 5, 10, 20); each stops at the first record that fails. No policy is "
-             "trained and no return is evaluated.", "",
-             "| dataset | setting | outcome | critic updates | final critic loss | max max-abs-Q |", "|---|---|---|---|---|---|"]
+             "Rule (`agents.recoil.critic_diverged`, judged once a setting has made all its updates; a max |Q| that "
+             "is not finite stops it at once): max |Q| of the target twin stays finite; the critic loss at the "
+             "last record is not ten times its half-way value; after the warm-up of 1 / ((1 - gamma) tau) = 20k "
+             "updates, the last max |Q| is under 10 x 200 and not above 1.1 x 200 while up over 1.25x on the "
+             "half-way record. Settings tried in order (layernorm off first, temperatures 1 (the released flag's "
+             "default), 2.5, 5, 10, 20). No policy is trained and no return is evaluated. Evidence beside the "
+             "rule (it reads none of it), at the last record: the fraction of the AWR weights at the cap of 100 "
+             "(training batches), and the expert's share of the policy weight on a fixed probe of offline "
+             "transitions, against the expert's share of those transitions.", "",
+             "| dataset | setting | outcome | critic updates | final critic loss | max max-abs-Q | last max-abs-Q "
+             "| AWR weights at cap | expert's weight share (of data) |", "|---|---|---|---|---|---|---|---|---|"]
     for dataset, choice in choices.items():
         for r in choice.tried:
             rec = r["records"]
             lines.append(f"| {dataset} | {setting_name(r['temperature'], r['layernorm'])} | "
                          f"{_outcome(r)} | {rec['step'][-1] if rec['step'] else 0} | "
-                         f"{rec['critic_loss'][-1]:.3g} | {max(rec['q_max_abs']):.1f} |")
+                         f"{rec['critic_loss'][-1]:.3g} | {max(rec['q_max_abs']):.1f} | {rec['q_max_abs'][-1]:.1f} | "
+                         f"{rec['awr_weight_capped'][-1]:.1%} | "
+                         f"{rec['expert_weight_share'][-1]:.1%} ({r['probe_expert_fraction']:.1%}) |")
     lines += ["", "Chosen (by dataset; `agents.recoil.TASK_SETTINGS` holds each task's random+expert choice, "
               "`agents.recoil.DATASET_SETTINGS` the others):", "",
               "```python"]
@@ -208,7 +246,7 @@ def main() -> None:
         choices[dataset] = choose(dataset, args.steps, args.record_every, args.precision)
         plot(dataset, choices[dataset].tried)
     # The table covers every dataset with results on disk, so runs of one dataset per core share it.
-    for folder in sorted(p for p in RESULTS.iterdir() if p.is_dir()):
+    for folder in sorted(p for p in RESULTS.iterdir() if p.name in list_datasets()):
         if folder.name not in choices:
             choices[folder.name] = choose(folder.name, args.steps, args.record_every, args.precision, run=False)
     order = sorted(choices, key=lambda name: list_datasets().index(name))  # task by task, as Table 1

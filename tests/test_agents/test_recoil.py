@@ -2,6 +2,7 @@
 divergence rule of the per-task settings, and the diagnostics it logs."""
 from __future__ import annotations
 
+import ast
 import json
 import math
 from pathlib import Path
@@ -13,7 +14,7 @@ from agents import train
 from agents.discriminator import Discriminator, DiscriminatorOptions
 from agents.networks import TwinQ, ValueNet
 from agents.recoil import (DATASET_SETTINGS, RULE_ORDER, TASK_SETTINGS, ReCOIL, ReCOILConfig,
-                           critic_diverged, judge_critic_run)
+                           critic_diverged, critic_not_finite, judge_critic_run)
 from imitate_data import parse_dataset_name
 
 SETTINGS_RESULTS = Path(__file__).resolve().parents[2] / "results" / "recoil_settings"
@@ -84,6 +85,33 @@ def test_divergence_rule():
     assert "max |Q|" in critic_diverged(steps, [math.inf, 180, 190, 190], [50, 40, 45, 60])
     assert "grew" in critic_diverged(steps, [150, 180, 199, 210], [50, 40, 45, 450])  # 10x over 20k..40k
     assert critic_diverged(steps, [150, 180, 199, 210], [5000, 400, 45, 60]) is None  # falling is fine
+    assert critic_not_finite(steps, [150, 180, 199, 210]) is None
+    assert "nan" in critic_not_finite(steps, [150, math.nan, 190, 190])
+
+
+def test_a_critic_run_is_judged_on_its_whole_course():
+    """A Q that overshoots its bound and settles by the run's end passes; one that rises to the
+    end fails; an unfinished run is only failed for a max |Q| that is not finite."""
+    steps = list(range(10_000, 100_001, 10_000))
+    overshoot = [250, 285, 382, 420, 400, 350, 300, 280, 260, 250]  # halfcheetah's 40k rise, then settling
+    rising = [250, 285, 382, 420, 500, 600, 700, 800, 900, 1000]
+    loss = [50.0] * 10
+
+    def result(q, upto=10):
+        return {"steps": 100_000, "records": {"step": steps[:upto], "q_max_abs": q[:upto], "critic_loss": loss[:upto]}}
+
+    assert judge_critic_run(result(overshoot)) == (None, True)
+    assert "up 2.00x" in judge_critic_run(result(rising))[0]
+    assert judge_critic_run(result(rising, upto=6)) == (None, False)  # 600 at 60k: not judged yet
+    assert "nan" in judge_critic_run(result([250, math.nan] + rising[2:], upto=4))[0]
+
+
+def _first_pass_choices() -> dict[str, dict]:
+    """The settings the first pass chose (its table's ``python`` block)."""
+    text = (SETTINGS_RESULTS / "first-pass" / "table.md").read_text()
+    block = text.split("```python\n")[1].split("```")[0]
+    return {line.split(":")[0].strip("'"): ast.literal_eval(line.split(": ", 1)[1].rstrip(","))
+            for line in block.splitlines() if line.startswith("'")}
 
 
 def _rule_choice(folder: Path) -> tuple[str, dict | None]:
@@ -101,12 +129,17 @@ def _rule_choice(folder: Path) -> tuple[str, dict | None]:
 
 def test_the_settings_in_code_are_the_rules_choices_in_the_committed_results():
     """TASK_SETTINGS and DATASET_SETTINGS hold what benchmarks/recoil_settings.py chose (never a
-    hand-picked setting), and every DATASET_SETTINGS entry has its committed critic-only runs."""
-    folders = {p.name: p for p in SETTINGS_RESULTS.iterdir() if p.is_dir()}
+    hand-picked setting), and every DATASET_SETTINGS entry has its committed critic-only runs; a
+    dataset the rule has not decided yet keeps the first pass's choice."""
+    first_pass = _first_pass_choices()
+    folders = {name: SETTINGS_RESULTS / name for name in first_pass}
+    folders |= {p.name: p for p in SETTINGS_RESULTS.iterdir() if p.is_dir() and p.name != "first-pass"}
     assert set(DATASET_SETTINGS) <= set(folders)
     assert {f"{task}-random+expert" for task in TASK_SETTINGS} <= set(folders)
     for dataset, folder in folders.items():
         outcome, setting = _rule_choice(folder)
+        if outcome == "in progress" and dataset in first_pass:
+            outcome, setting = "passed", first_pass[dataset]
         composition = parse_dataset_name(dataset)
         if (composition.offline_level, composition.expert_level) == ("random", "expert"):
             assert outcome == "passed" and TASK_SETTINGS[composition.task] == setting, dataset
