@@ -32,6 +32,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -93,7 +94,7 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
     records = {"step": [], "critic_loss": [], "q_max_abs": [], "value_loss": [], "v_mean": [], "q_expert_mean": [],
                "awr_weight_mean": [], "awr_weight_capped": [], "expert_weight_share": []}
     probe = probe_indices(learner)
-    probe_is_expert = torch.as_tensor(dataset.offline.is_expert)[probe].float()
+    probe_is_expert = torch.as_tensor(np.asarray(dataset.offline.is_expert)[probe.numpy()]).float()
     step = 0
     if checkpoint.exists():
         state = torch.load(checkpoint, weights_only=True)
