@@ -76,6 +76,21 @@ def last_three(result: dict, scale: str) -> float:
     return float(np.mean([row[SCALES[scale]] for row in result["evaluations"][-3:]]))
 
 
+def best_periodic(result: dict, scale: str) -> float:
+    """The best of the run's periodic evaluations: what the released ReCOIL code tracks and
+    prints as ``best_eval_returns`` (there every 5k steps over 10 episodes)."""
+    return max(row[SCALES[scale]] for row in result["evaluations"])
+
+
+def expert_level(result: dict) -> float:
+    """The expert policy's own score on D4RL's scale: its mean return over the 100 seeded episodes
+    that set ``ref_max_score`` at build time (100 on ours by definition). The expert split is 1000
+    transitions of that policy: the level the methods imitate, a ceiling for a cell whose paper
+    score lies above it (the paper's experts are D4RL's)."""
+    (_, ref_max), (d4rl_min, d4rl_max) = result["reference_scores"]["ours"], result["reference_scores"]["d4rl"]
+    return 100 * (ref_max - d4rl_min) / (d4rl_max - d4rl_min)
+
+
 PROTOCOL = """Protocol (issue 17). Methods: `recoil` (the Table 1 method, per-task settings of
 `agents.recoil.TASK_SETTINGS` chosen by the divergence rule from critic-only runs, never from
 returns, or per dataset in `agents.recoil.DATASET_SETTINGS` where its critics diverged under its
@@ -83,8 +98,9 @@ task's setting and the rule chose again on that dataset; those first runs are in
 results/superseded/), `smodice`, `oril`, `rce` with the released hyperparameters; reference rows
 """ + " and ".join(f"`{name}`" for name in REFERENCE_ROWS) + """ (on the expert split only: their runs on one of
 a task's datasets stand for the other two). 100k gradient steps per run (the released code runs
-1M), learning-rate schedules spanning the run, an evaluation every 10k steps over 10 episodes and a
-final evaluation over 50 seeded episodes; seeds 0, 1, 2 per cell. Precision, one per method over
+1M; `recoil` is the only method with a learning-rate schedule, its actor's cosine decay, which in
+these runs spanned the run's length rather than the released 1M), an evaluation every 10k steps
+over 10 episodes and a final evaluation over 50 seeded episodes; seeds 0, 1, 2 per cell. Precision, one per method over
 all its cells: `recoil` in bf16 autocast with float32 value heads (issue 18: scores unchanged
 against fp32 on hopper), in native bf16 kernels (AMX, or AVX-512-BF16) or, on AVX2-only cores,
 with emulated bf16 products (agents/bf16.py: the same arithmetic up to the order of float32 sums;
@@ -326,8 +342,12 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
             row.append(text)
         lines.append(f"| {dataset} | " + " | ".join(row) + " |")
     lines += ["", "## Every cell with results", "",
+              "\"best periodic\": each seed's best periodic evaluation, the released ReCOIL code's `best_eval_returns`, "
+              "which the paper may report (it does not say); the table's number is the final score. \"expert\": the "
+              "expert policy's own score (its 100 seeded episodes at build time): the level of the demonstrations, "
+              "where the paper's D4RL experts may stand higher.", "",
               "| dataset | algorithm | n | final, D4RL | final, ours | per seed (D4RL) | last 3 evaluations, D4RL "
-              "| last 3 evaluations, ours | paper (D4RL) |", "|---" * 9 + "|"]
+              "| last 3 evaluations, ours | best periodic, D4RL | expert, D4RL | paper (D4RL) |", "|---" * 11 + "|"]
     for dataset in rows:
         for algorithm in columns:
             group = cells.get((algorithm, dataset))
@@ -338,7 +358,8 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
             lines.append(f"| {dataset} | {algorithm} | {len(group)}{of(algorithm, dataset)} | {_mean_std([final_score(r, 'd4rl') for r in group])} "
                          f"| {_mean_std([final_score(r, 'ours') for r in group])} | {seeds} "
                          f"| {_mean_std([last_three(r, 'd4rl') for r in group])} "
-                         f"| {_mean_std([last_three(r, 'ours') for r in group])} | {p} |")
+                         f"| {_mean_std([last_three(r, 'ours') for r in group])} "
+                         f"| {_mean_std([best_periodic(r, 'd4rl') for r in group])} | {expert_level(group[0]):.1f} | {p} |")
     lines += ["", "## Budget", "",
               "Wall time of the runs that did not resume (a resumed run's covers only its last part), on the "
               "machine that made each (see each JSON's `host`): the median, the fastest and the slowest, and what "

@@ -17,7 +17,8 @@ def result(seed: int, curve: list[float], wall: float = 3600.0, resumed: int | N
     return {"algorithm": algorithm, "dataset": dataset, "seed": seed, "steps": 10_000 * len(curve),
             "precision": "bf16", "compile": True, "eval_every": 10_000, "eval_episodes": 10,
             "final_episodes": 50, "evaluations": evaluations, "last_evaluation": evaluations[-1],
-            "final_evaluation": evaluations[-1], "wall_time_s": wall, "resumed_from_step": resumed}
+            "final_evaluation": evaluations[-1], "wall_time_s": wall, "resumed_from_step": resumed,
+            "reference_scores": {"ours": [20.0, 2020.0], "d4rl": [-20.0, 3980.0]}}
 
 
 def test_a_cell_rising_by_more_than_the_seeds_std_is_extended():
@@ -236,3 +237,14 @@ def test_the_table_defaults_to_the_step_count_most_runs_have_and_its_own_finding
     md, _ = write_table(runs, tmp_path / "results" / "table1-50k", steps=50_000)
     assert "Checked at 30k." not in md.read_text()
     assert "Not checked yet." in md.read_text()  # 50.0 against the paper's 95.04 ± 4.48
+
+
+def test_each_cell_shows_the_best_periodic_evaluation_and_the_expert_level():
+    """The released code's ``best_eval_returns`` (each seed's best periodic evaluation, meaned over
+    seeds) beside the final score, and the expert policy's own level on D4RL's scale: ref_max 2020
+    on D4RL's [-20, 3980] is 51.0."""
+    runs = [result(0, [10, 60, 30]), result(1, [40, 20, 50])]
+    row = next(line for line in markdown(runs, 30_000, datasets=["hopper-random+expert"]).splitlines()
+               if line.startswith("| hopper-random+expert | recoil") and "| 2 |" in line)
+    cells = [c.strip() for c in row.split("|")]
+    assert cells[9:11] == ["55.0 ± 5.0", "51.0"]
