@@ -10,7 +10,12 @@ import torch
 
 from agents import ALGORITHMS, train
 from agents.loop import PRECISIONS, resolve_precision
+from agents.table import PROTOCOL_STEPS, cell_comparison
 from imitate_data import DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset
+
+
+# The committed Table 1 results of a clone of the repository (absent from an installed wheel).
+TABLE1_RESULTS = Path(__file__).resolve().parents[1] / "results" / "runs"
 
 
 def options_of(items: list[str]) -> dict:
@@ -38,7 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="log.csv, curve.png, checkpoint.pt")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out (same dataset and options)")
     parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of the updates")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="processes that record the dataset if it is not built yet (the bytes are the same whatever the number)")
     parser.add_argument("--precision", default="fp32", choices=list(PRECISIONS),
                         help="bf16 autocast of the updates (fast with AMX or AVX-512-BF16; see "
                              "benchmarks/bench_precision.py); "
@@ -60,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"imitate-train: precision auto -> {args.precision} (native bf16 matmuls on this CPU: "
               f"{'yes' if args.precision == 'bf16' else 'no'})")
     try:
-        dataset = load_dataset(args.dataset, sizes=DatasetSizes.parse(args.sizes))
+        dataset = load_dataset(args.dataset, sizes=DatasetSizes.parse(args.sizes), jobs=args.jobs)
         out = args.out or Path("runs") / "agents" / f"{args.algorithm}-{dataset.name}-seed{args.seed}"
         history = train(args.algorithm, dataset, steps=args.steps, seed=args.seed, eval_every=args.eval_every,
                         eval_episodes=args.eval_episodes, out_dir=out, resume=args.resume, overwrite=args.overwrite,
@@ -72,7 +79,24 @@ def main(argv: list[str] | None = None) -> int:
         last = history[-1]
         print(f"{args.algorithm} on {dataset.name}, seed {args.seed}, {last['step']} steps: normalized score "
               f"{last['normalized_score']:.1f} (D4RL scale {last['d4rl_normalized_score']:.1f}); log in {out}")
+        if dataset.sizes.is_canonical:
+            print_comparison(dataset.name, last, args.eval_episodes)
     return 0
+
+
+def print_comparison(dataset: str, last: dict, episodes: int) -> None:
+    """This run's score beside Table 1's cell (the committed results of a clone, else the paper's),
+    and how this run differs from the table's protocol."""
+    lines = cell_comparison(TABLE1_RESULTS, dataset)
+    if not lines:
+        return
+    print(f"\nTable 1, {dataset}, final scores at {PROTOCOL_STEPS} steps over 3 seeds, normalized (ours; D4RL's "
+          f"scale in brackets): mean ± std")
+    for line in lines:
+        print(f"  {line}")
+    print(f"This run: {last['normalized_score']:.1f} (D4RL {last['d4rl_normalized_score']:.1f}) at step {last['step']}, "
+          f"its last periodic evaluation over {episodes} episodes; Table 1's runs: {PROTOCOL_STEPS} steps, then 50 "
+          f"seeded episodes (imitate-sweep, docs/reproduce-table1.md).")
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
+from imitate_data.progress import progress_bar
 
 from agents import checkpoint as checkpoints
 from agents.algorithm import Algorithm
@@ -346,7 +346,7 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
         board = TensorBoardLog(out, algorithm.diagnostics, step if resume else None)
 
     logs: dict[str, torch.Tensor] = {}
-    bar = tqdm(total=steps, initial=step, desc=f"{name} on {dataset.name}", disable=not progress,
+    bar = progress_bar(total=steps, initial=step, desc=f"{name} on {dataset.name}", disable=not progress,
                dynamic_ncols=True)
     while step < steps:
         logs = learner.update()

@@ -345,7 +345,7 @@ def run_sweep(runs: list[Run], *, address: str | None = None, max_retries: int =
     """Run every unfinished run as one Ray task (``num_cpus=1``) and write each result as it
     arrives; returns (finished now, failed with their errors). Starts a local Ray on every core,
     or joins ``address`` (``auto``, ``ray://host:10001``), unless Ray is already initialised."""
-    from tqdm import tqdm
+    from imitate_data.progress import progress_bar
 
     ray = _import_ray()
     problems = [p for p in map(conflict, runs) if p]
@@ -368,7 +368,7 @@ def run_sweep(runs: list[Run], *, address: str | None = None, max_retries: int =
     task = ray.remote(num_cpus=1, max_retries=max_retries)(execute)
     pending = {task.options(name=run.label.replace(" ", "/")).remote(run): run for run in todo}
     finished, failed = [], []
-    with tqdm(total=len(todo), desc="runs finished", unit="run", disable=not progress, dynamic_ncols=True) as bar:
+    with progress_bar(total=len(todo), desc="runs finished", unit="run", disable=not progress, dynamic_ncols=True) as bar:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             run = pending.pop(ready[0])

@@ -492,6 +492,24 @@ def figure(results: list[dict], steps: int, path: Path, algorithms: list[str] | 
     plt.close(fig)
 
 
+def cell_comparison(results_root: Path, dataset: str, steps: int = PROTOCOL_STEPS) -> list[str]:
+    """Lines that set a run on ``dataset`` beside Table 1's cell: each method's final score over
+    its seeds at ``steps`` (ours and D4RL's scale) from the results under ``results_root``, with
+    the paper's number where it has one; the paper's numbers alone where no result is there."""
+    results = load_results(results_root) if Path(results_root).is_dir() else []
+    table = _cells(results, steps, None, [dataset])
+    lines = []
+    for column in table.columns:
+        group = table.groups.get((column, dataset))
+        paper = table.paper.get((column, dataset))
+        if not group and not paper:
+            continue
+        ours = (f"{_mean_std([final_score(r, 'ours') for r in group])} (D4RL {_mean_std([final_score(r, 'd4rl') for r in group])},"
+                f" n={len(group)})" if group else "no result here")
+        lines.append(f"{column}: {ours}" + (" [paper: {:.2f} ± {:.2f}]".format(*paper) if paper else ""))
+    return lines
+
+
 def write_table(results_root: Path, out: Path, steps: int | None = None, algorithms: list[str] | None = None,
                 datasets: list[str] | None = None) -> tuple[Path, Path]:
     """``out``.md and ``out``.png from the results under ``results_root`` at ``steps`` gradient

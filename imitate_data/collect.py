@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Callable, Iterator
 import gymnasium as gym
 from gymnasium.envs.registration import EnvSpec
 import numpy as np
-from tqdm import tqdm
+from imitate_data.progress import progress_bar
 
 from imitate_data.episode import Episode
 from imitate_data.registry import MAX_EPISODE_STEPS
@@ -91,7 +91,7 @@ def collect(env: gym.Env, policy: Policy, base: int, *, steps: int | None = None
         raise ValueError("collect() takes exactly one of steps= or episodes=")
     out: list[Episode] = []
     total = 0
-    bar = tqdm(total=steps if steps is not None else episodes, desc=desc, disable=not progress,
+    bar = progress_bar(total=steps if steps is not None else episodes, desc=desc, disable=not progress,
                unit="step" if steps is not None else "episode", dynamic_ncols=True, leave=False)
 
     def more() -> bool:

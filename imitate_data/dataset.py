@@ -113,16 +113,16 @@ def build_dataset(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: 
     zoo.build(zoo.plan(sources.composition(name, zoo), sizes, Inputs()), progress=progress, force=force, jobs=jobs)
 
 
-def make_ready(source: Source, plan: Plan, *, build: bool = True, progress: bool = True) -> None:
-    """Check ``plan``'s status; build what it lacks (unless ``build`` is False: then say how), and
-    check again: afterwards it loads, or this raised why not."""
+def make_ready(source: Source, plan: Plan, *, build: bool = True, progress: bool = True, jobs: int = 1) -> None:
+    """Check ``plan``'s status; build what it lacks (unless ``build`` is False: then say how) with
+    ``jobs`` recording processes, and check again: afterwards it loads, or this raised why not."""
     comp = plan.composition
     problems = source.status(plan)
     if not problems:
         return
     if not build:
         raise DatasetError(f"{source.describe(comp)} is not ready: {'; '.join(problems)}. {source.build_hint(comp)}")
-    source.build(plan, progress=progress)
+    source.build(plan, progress=progress, jobs=jobs)
     problems = source.status(plan)
     if problems:
         raise DatasetError(f"{source.describe(comp)}: still not ready after {source.build_verb}: {'; '.join(problems)}")
@@ -130,8 +130,9 @@ def make_ready(source: Source, plan: Plan, *, build: bool = True, progress: bool
 
 def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes: DatasetSizes = DatasetSizes(),
                  source: str = "zoo", files: dict[str, str | Path] | None = None, folder: str | Path | None = None,
-                 download: bool = False) -> ImitationDataset:
-    """Load a composition such as ``hopper-random+expert``, building it first if needed.
+                 download: bool = False, jobs: int = 1) -> ImitationDataset:
+    """Load a composition such as ``hopper-random+expert``, building it first if needed (``jobs``
+    processes record; the bytes are the same whatever their number).
 
     ``sizes`` other than the protocol's give a separate dataset (its own Minari namespace).
     ``source="d4rl"`` composes D4RL's files (``files={"random": path, "expert": path}``, or
@@ -142,7 +143,7 @@ def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes:
     check_arguments(name, sizes, files, folder)
     found = sources.get(source)
     plan = found.plan(sources.composition(name, found), sizes, Inputs(files, folder, download))
-    make_ready(found, plan, build=build, progress=progress)
+    make_ready(found, plan, build=build, progress=progress, jobs=jobs)
     return load_splits(plan.composition, sizes, plan.recipe.split_ids)
 
 

@@ -445,7 +445,7 @@ def flatten(dataset_id: str, progress: bool = False, root: Path | None = None) -
     is copied: its shapes, its sha256 against its attribute (an episode that disagrees is read
     again through h5py before it is called damaged) and, at the end, all digests against the
     dataset's ``content_sha256`` and the floats for NaN and inf."""
-    from tqdm import tqdm
+    from imitate_data.progress import progress_bar
 
     metadata = read_metadata(dataset_id, root)
     n, n_episodes = metadata["total_steps"], metadata["total_episodes"]
@@ -466,7 +466,7 @@ def flatten(dataset_id: str, progress: bool = False, root: Path | None = None) -
         }
         t = 0
         digests, damaged = [], None
-        for i in tqdm(range(n_episodes), desc=f"flatten {dataset_id}", disable=not progress,
+        for i in progress_bar(range(n_episodes), desc=f"flatten {dataset_id}", disable=not progress,
                       leave=False, dynamic_ncols=True):
             episode, attrs = groups.read(i)
             digest = episode_digest(*(episode[key] for key in EPISODE_KEYS))

@@ -8,7 +8,7 @@ splits against their sources, and the transition cache against its manifest.
 from __future__ import annotations
 
 import numpy as np
-from tqdm import tqdm
+from imitate_data.progress import progress_bar
 
 from imitate_data import compose, sources, storage
 from imitate_data.errors import DatasetError
@@ -39,7 +39,7 @@ def verify_minari_dataset(dataset_id: str, progress: bool = False) -> list[str]:
         with storage.episode_groups(dataset_id) as groups:
             if len(groups) != metadata["total_episodes"]:
                 problems.append(f"{dataset_id}: {len(groups)} episodes, metadata says {metadata['total_episodes']}")
-            for i in tqdm(range(len(groups)), desc=f"verify {dataset_id}", disable=not progress, leave=False):
+            for i in progress_bar(range(len(groups)), desc=f"verify {dataset_id}", disable=not progress, leave=False):
                 where = f"{dataset_id} episode {i}"
                 try:
                     group = groups[i]

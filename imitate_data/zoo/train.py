@@ -29,7 +29,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import torch
-from tqdm import tqdm
+from imitate_data.progress import progress_bar
 
 from imitate_data.collect import episode_returns
 from imitate_data.files import atomic_file, atomic_torch_save
@@ -271,7 +271,7 @@ class Trainer:
 
     def run(self) -> None:
         cfg = self.cfg
-        bar = tqdm(total=cfg.total_steps, initial=self.step, desc=f"SAC {cfg.task}", unit="step",
+        bar = progress_bar(total=cfg.total_steps, initial=self.step, desc=f"SAC {cfg.task}", unit="step",
                    dynamic_ncols=True)
         if self.history:
             bar.set_postfix(eval_return=f"{self.history[-1]['eval_return_mean']:.0f}")

@@ -6,7 +6,7 @@ import re
 
 import pytest
 
-from agents.table import (budget, critic_divergence, disagrees, markdown, read_findings, read_notes, still_rising,
+from agents.table import (budget, cell_comparison, critic_divergence, disagrees, markdown, read_findings, read_notes, still_rising,
                           write_table)
 
 
@@ -248,3 +248,18 @@ def test_each_cell_shows_the_best_periodic_evaluation_and_the_expert_level():
                if line.startswith("| hopper-random+expert | recoil") and "| 2 |" in line)
     cells = [c.strip() for c in row.split("|")]
     assert cells[9:11] == ["55.0 ± 5.0", "51.0"]
+
+
+def test_a_run_is_set_beside_its_table1_cell(tmp_path):
+    """The main job's comparison: each method's final score over its seeds from the results
+    folder, the paper's number beside; without results, the paper's numbers alone."""
+    for seed, final in enumerate([80.0, 90.0]):
+        run = result(seed, [50, final])
+        run["steps"] = 100_000
+        path = tmp_path / "recoil" / "hopper-random+expert" / f"seed{seed}-100000-bf16-compiled.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(run))
+    lines = cell_comparison(tmp_path, "hopper-random+expert")
+    assert "recoil (bf16, compiled): 85.0 ± 5.0 (D4RL 85.0 ± 5.0, n=2) [paper: 95.04 ± 4.48]" in lines
+    assert "smodice: no result here [paper: 101.61 ± 7.69]" in lines
+    assert all("no result here" in line for line in cell_comparison(tmp_path / "absent", "hopper-random+expert"))
