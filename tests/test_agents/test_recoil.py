@@ -204,7 +204,7 @@ def test_a_short_run_is_the_first_steps_of_a_longer_one(small_dataset, tmp_path)
     """The actor's schedule spans the released 1M updates whatever ``steps`` is: a compiled 2k-step
     run logs exactly the first 2k steps of a 4k-step run, and resuming the 2k run with
     ``steps=4000`` continues that same run."""
-    kwargs = dict(seed=3, eval_every=500, eval_episodes=1, progress=False, batch_size=64, compile=True)
+    kwargs = dict(seed=3, eval_every=500, eval_episodes=1, progress=False, batch_size=16, compile=True)
     short = train("recoil", small_dataset, steps=2000, out_dir=tmp_path / "run", **kwargs)
     long = train("recoil", small_dataset, steps=4000, **kwargs)
     assert [row["step"] for row in short] == [500, 1000, 1500, 2000]
