@@ -54,7 +54,7 @@ def recoil_extraction_weights(w_expert: torch.Tensor, w_offline: torch.Tensor, b
 # still overrides.
 TASK_SETTINGS: dict[str, dict] = {
     "ant": {"temperature": 2.5, "layernorm": False},
-    "halfcheetah": {"temperature": 5.0, "layernorm": True},
+    "halfcheetah": {"temperature": 2.5, "layernorm": False},
     "hopper": {"temperature": 2.5, "layernorm": False},
     "walker2d": {"temperature": 2.5, "layernorm": False},
 }
