@@ -5,8 +5,8 @@ Why the literal form is only an ablation: with zero reward, Eq. 15 is convex in 
 gradient at V = 0 is beta times the Bellman-flow residual of d^E, which is zero whenever the
 expert's visitation is reachable from d0 (it is a visitation of the expert's own policy). So
 V = 0 is optimal, the learned ratio is 1 everywhere and the extraction reduces to BC on the
-1000-transition expert split: ``recoil-eq15`` measured the level of ``bc`` (README), and
-``tests/test_tabular.py`` checks on exact tabular duals that V = 0 minimises Eq. 15 when d^E is
+1000-transition expert split: ``recoil-eq15`` measured the level of ``bc`` (results/agents/README.md), and
+``tests/test_agents/test_tabular.py`` checks on exact tabular duals that V = 0 minimises Eq. 15 when d^E is
 reachable and does not when it is not. Table 1 came from the released method."""
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def recoil_extraction_weights(w_expert: torch.Tensor, w_offline: torch.Tensor, b
 
 # Per-task settings of ``recoil`` chosen by the authors' rule (``critic_diverged``) from critic-only
 # runs on each task's random+expert dataset, never from evaluation returns:
-# benchmarks/recoil_settings.py, evidence in results/recoil_settings/. Where the rule has not yet
+# reproduce/table1/recoil_settings.py, evidence in results/recoil_settings/. Where the rule has not yet
 # decided a dataset on the ladder below, the choice of its first pass (ladder from 2.5, judged at
 # every record: results/recoil_settings/first-pass/) stands. A user's ``--set temperature=...``
 # still overrides.
@@ -70,7 +70,7 @@ DATASET_SETTINGS: dict[str, dict] = {
 # raise the temperature until Q stops diverging.
 TEMPERATURES = (1.0, 2.5, 5.0, 10.0, 20.0)
 # The order the settings rule tries (temperature, layernorm) in: LayerNorm only where no temperature
-# holds without it (benchmarks/recoil_settings.py, and the test that the settings here are its choices)
+# holds without it (reproduce/table1/recoil_settings.py, and the test that the settings here are its choices)
 RULE_ORDER = tuple((temperature, layernorm) for layernorm in (False, True) for temperature in TEMPERATURES)
 
 
@@ -127,7 +127,7 @@ def critic_diverged(steps: list[int], q_max_abs: list[float], critic_loss: list[
 
 
 def judge_critic_run(result: dict, steps: int | None = None) -> tuple[str | None, bool]:
-    """A stored critic-only run (a JSON of benchmarks/recoil_settings.py) judged by the rule as it
+    """A stored critic-only run (a JSON of reproduce/table1/recoil_settings.py) judged by the rule as it
     is now, under the dataclass defaults the rule compares settings at: (why it diverged, or None
     while it holds; whether it has run ``steps`` updates, by default the steps it was asked for).
     An unfinished run is judged only on finiteness: the rest waits for its last record."""
@@ -162,7 +162,7 @@ class ReCOILConfig:
 
 
 class ReCOIL(Algorithm):
-    """ReCOIL as released by its authors (chufanchen/ReCOIL ``offline/``, facts section 4) and run
+    """ReCOIL as released by its authors (chufanchen/ReCOIL ``offline/``) and run
     for the paper's Table 1. Per update: V, then actor, then Q, then Polyak. It differs from Eq. 15:
     a twin Q with fixed targets (+200 on expert pairs, the LSIQ trick) stands in for the dual
     variable, V is a Gumbel/linex regression onto min Q (reverse KL, semi-gradient), and the
@@ -260,7 +260,7 @@ class ReCOIL(Algorithm):
     def update(self, batch: dict, train_policy: bool = True) -> dict[str, torch.Tensor]:
         """One released update: V, actor, Q, Polyak. ``train_policy=False`` skips the actor step:
         V and Q never read the policy, so they follow a full run's trajectory
-        (``benchmarks/recoil_settings.py``)."""
+        (``reproduce/table1/recoil_settings.py``)."""
         mix, exp = batch["offline"], batch["expert"]
         n = len(mix["observations"])
         obs = torch.cat([mix["observations"], exp["observations"]])

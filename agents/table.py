@@ -76,7 +76,7 @@ def last_three(result: dict, scale: str) -> float:
     return float(np.mean([row[SCALES[scale]] for row in result["evaluations"][-3:]]))
 
 
-PROTOCOL = """Protocol (issue 17). Methods: `recoil` (the Table 1 method, per-task settings of
+PROTOCOL = """Protocol. Methods: `recoil` (the Table 1 method, per-task settings of
 `agents.recoil.TASK_SETTINGS` chosen by the divergence rule from critic-only runs, never from
 returns, or per dataset in `agents.recoil.DATASET_SETTINGS` where its critics diverged under its
 task's setting and the rule chose again on that dataset; those first runs are in
@@ -85,15 +85,14 @@ results/superseded/), `smodice`, `oril`, `rce` with the released hyperparameters
 a task's datasets stand for the other two). 100k gradient steps per run (the released code runs
 1M), learning-rate schedules spanning the run, an evaluation every 10k steps over 10 episodes and a
 final evaluation over 50 seeded episodes; seeds 0, 1, 2 per cell. Precision, one per method over
-all its cells: `recoil` in bf16 autocast with float32 value heads (issue 18: scores unchanged
-against fp32 on hopper), in native bf16 kernels (AMX, or AVX-512-BF16) or, on AVX2-only cores,
-with emulated bf16 products (agents/bf16.py: the same arithmetic up to the order of float32 sums;
-a run's JSON says which in `bf16_products`, absent from the runs that finished before it, all on
-AMX cores); the others in
-fp32, chosen when autocast's own bf16 kernels on AVX2-only cores ran 14-19x slower than fp32
-(benchmarks/bench_precision.py). A cell whose mean curve is
-still rising at the last step (last evaluation above the one before by more than the seeds' std
-at the last evaluation) is run to 300k steps for that method and reported at both lengths
+all its cells: `recoil` in bf16 autocast with float32 value heads (scores unchanged against fp32
+on hopper: results/precision/recoil-20000.md), in native bf16 kernels (AMX, or AVX-512-BF16) or,
+on AVX2-only cores, with emulated bf16 products (agents/bf16.py: the same arithmetic up to the
+order of float32 sums; a run's JSON says which in `bf16_products`, absent from the runs that
+finished before it, all on AMX cores); the others in fp32, chosen when autocast's own bf16
+kernels on AVX2-only cores ran 14-19x slower than fp32 (benchmarks/bench_precision.py). A cell
+whose mean curve is still rising at the last step (last evaluation above the one before by more
+than the seeds' std at the last evaluation) is run to 300k steps for that method and reported at both lengths
 (`extensions` below). Data: this package's Gymnasium v5 datasets from its SAC policy zoo, not
 D4RL's."""
 
@@ -279,7 +278,7 @@ def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datase
 def markdown(results: list[dict], steps: int, algorithms: list[str] | None = None,
              datasets: list[str] | None = None, command: str | None = None, notes: dict | None = None) -> str:
     """The results file. ``notes`` (``read_notes``): what each cell's runs show and what was
-    checked, and ``benchmarks/run_cost.py``'s projected costs."""
+    checked, and ``reproduce/table1/run_cost.py``'s projected costs."""
     notes = notes or {}
     table = _cells(results, steps, algorithms, datasets)
     cells, columns, rows, paper, shared, extended = table
@@ -356,7 +355,7 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
         timed_algorithms = {next(r["algorithm"] for r in used if label(r) == t.algorithm) for t in timed}
         projected = {a: s for a, s in costs["summary"].items() if a not in timed_algorithms}
         if projected:
-            lines += ["", "Projected for the methods without a timed run (`benchmarks/run_cost.py`, results/run_cost.json): "
+            lines += ["", "Projected for the methods without a timed run (`reproduce/table1/run_cost.py`, results/run_cost.json): "
                       "each run's parts timed on each task's random+expert cell, in rounds that also time an anchor "
                       "method whose committed runs give its real cost; a cost is that times the median over rounds of "
                       "the run's projection over the anchor's:",

@@ -39,7 +39,6 @@ import argparse
 import importlib.util
 import os
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -55,8 +54,7 @@ from agents.loop import Learner
 def small_dataset():
     from imitate_data import DatasetSizes, load_dataset
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from helpers import make_zoo
+    from imitate_data.testing import make_zoo
 
     root = Path(tempfile.mkdtemp())
     make_zoo(root / "zoo")
@@ -193,7 +191,7 @@ def main() -> None:
         d3rlpy_peers(dataset, args.updates, args.rounds)
     elif not args.no_d3rlpy:
         print("d3rlpy is not installed: no peer ratios (pip install 'imitate-data[d3rlpy]' in its own environment, "
-              "see README 'Use with other libraries')")
+              "see docs/interop.md)")
     print(f"{'algorithm':18s} {'batch':>16s} {'reference/s':>12s} {'ours/s':>8s} {'ratio':>6s} "
           f"{'GFLOP/upd':>9s} {'GFLOP/s':>8s} {'bf16 mm GFLOP/s':>15s} {'of bf16':>7s}")
     for name in args.algorithms:

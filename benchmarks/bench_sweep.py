@@ -4,7 +4,7 @@ Ray's own cost per task (start-up, scheduling), measured side by side in one run
     python benchmarks/bench_sweep.py [--runs 4] [--steps 2000]
 
 The runs: ``bc`` with seeds 0..runs-1 on a small hopper-random+expert variant built from a
-throwaway zoo in a temporary Minari root (tests/helpers.py's; the cost of an update does not
+throwaway zoo in a temporary Minari root (``imitate_data.testing``'s; the cost of an update does not
 depend on the data), evaluated every steps/4 over 5 episodes, final evaluation over 10. First
 the in-process reference (``agents.sweep.run_in_process``, in this process with torch imported
 and the data loaded: its best case), then ``agents.sweep.run_sweep`` from a fresh local
@@ -18,12 +18,9 @@ import argparse
 import json
 import os
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
@@ -34,8 +31,7 @@ def main() -> None:
     args = parser.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
-    sys.path.insert(0, str(ROOT / "tests"))
-    from helpers import SMALL, make_zoo
+    from imitate_data.testing import SMALL, make_zoo
 
     make_zoo(tmp / "zoo")
     # Before Ray starts: its workers inherit the environment, so they find the same data.

@@ -1,16 +1,11 @@
-"""Builders shared by the tests and benchmarks (conftest.py holds the fixtures, built from these).
+"""Builders shared by the tests (conftest.py holds the fixtures, built from these).
 
-The test zoo's actors hold one constant action with a little noise. On Hopper the "expert"
-(0, 0, 0.6) survives about 120 steps for a return near 226; uniform random actions score about
-15, the zero action 130 and a quarter of the expert's action 75, so a learner that averages
-expert and random actions (bc-all on a mostly random mixture) scores well below one that
-imitates the expert. The D4RL and Minari builders write small files in those libraries' exact
-layouts."""
+The test zoo and the small sizes live in the package (``imitate_data.testing``), so that the
+benchmarks use them too; they are re-exported here. The D4RL and Minari builders write small
+files in those libraries' exact layouts."""
 from __future__ import annotations
 
 import contextlib
-import json
-import math
 from pathlib import Path
 from typing import Iterator
 
@@ -23,37 +18,11 @@ from gymnasium.envs.registration import EnvSpec
 from minari.data_collector.episode_buffer import EpisodeBuffer
 from minari.dataset.minari_storage import MinariStorage
 
-from imitate_data import DatasetSizes, storage
-from imitate_data.files import sha256_file
-from imitate_data.policies import TanhGaussianActor
+from imitate_data import storage
+from imitate_data.testing import OBS_ACT, SMALL, constant_actor, make_zoo
 
-SMALL = DatasetSizes(offline_steps=3000, expert_trajectories=4, few_expert_trajectories=2,
-                     expert_split_steps=100, reference_episodes=5)
-OBS_ACT = {"hopper": (11, 3), "walker2d": (17, 6)}
-
-
-def constant_actor(task: str, action_last: float, log_std: float, seed: int) -> dict:
-    torch.manual_seed(seed)
-    actor = TanhGaussianActor(*OBS_ACT[task])
-    with torch.no_grad():
-        actor.mean.weight.zero_()
-        actor.mean.bias.zero_()
-        actor.mean.bias[-1] = math.atanh(action_last)
-        actor.log_std.weight.zero_()
-        actor.log_std.bias.fill_(log_std)
-    return actor.state_dict()
-
-
-def make_zoo(folder, tasks=("hopper",), seed: int = 0) -> None:
-    manifest = {}
-    for task in tasks:
-        (folder / task).mkdir(parents=True, exist_ok=True)
-        manifest[task] = {}
-        for level, action_last in (("expert", 0.6), ("medium", 0.3)):
-            path = folder / task / f"{level}.pt"
-            torch.save(constant_actor(task, action_last, -3.0, seed), path)
-            manifest[task][level] = {"sha256": sha256_file(path)}
-    (folder / "zoo.json").write_text(json.dumps(manifest))
+__all__ = ["OBS_ACT", "SMALL", "box", "constant_actor", "episodes", "killed_at_update", "make_d4rl", "make_zoo",
+           "state_keys", "synthetic_batch", "write_minari"]
 
 
 # --- files in D4RL's layout --------------------------------------------------------------------

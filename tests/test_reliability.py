@@ -1,5 +1,5 @@
 """Attacks of a hostile or careless user, on tiny sizes: every bad input a clear error, every
-corruption caught where it is used, data never runs code (issue 14). One section per class."""
+corruption caught where it is used, data never runs code (docs/guarantees.md). One section per class."""
 from __future__ import annotations
 
 import dataclasses

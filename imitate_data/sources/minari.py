@@ -261,7 +261,7 @@ class MinariSource(ImportedSource):
         high = float(np.mean([e.episode_return for e in expert.episodes]))
         return (low, high), {
             "ref_min_score": f"measured: mean return of uniform random actions over {plan.sizes.reference_episodes} "
-                             f"seeded episodes of {env.spec.id} (Minari issue 323: the datasets record none)",
+                             f"seeded episodes of {env.spec.id} (the datasets record none: Farama-Foundation/Minari#323)",
             "ref_max_score": f"mean return of the {len(expert.episodes)} episodes of {plan.inputs[plan.expert_level].label}"}
 
     def d4rl_scores(self, comp: Composition) -> tuple[float, float]:

@@ -128,7 +128,7 @@ def _rule_choice(folder: Path) -> tuple[str, dict | None]:
 
 
 def test_the_settings_in_code_are_the_rules_choices_in_the_committed_results():
-    """TASK_SETTINGS and DATASET_SETTINGS hold what benchmarks/recoil_settings.py chose (never a
+    """TASK_SETTINGS and DATASET_SETTINGS hold what reproduce/table1/recoil_settings.py chose (never a
     hand-picked setting), and every DATASET_SETTINGS entry has its committed critic-only runs; a
     dataset the rule has not decided yet keeps the first pass's choice."""
     first_pass = _first_pass_choices()

@@ -79,7 +79,7 @@ def test_the_finding_on_runs_that_stand_for_twins_is_listed_once():
 def test_the_table_lists_the_extensions_and_pairs_the_paper_with_our_label():
     runs = [result(s, [10, 20, 30 + s]) for s in range(3)]
     md = markdown(runs, 30_000, datasets=["hopper-random+expert"])
-    assert md.index("Protocol (issue 17)") < md.index("## Final score")
+    assert md.index("Protocol. Methods:") < md.index("## Final score")
     assert "- hopper-random+expert, recoil (bf16, compiled)" in md
     # the paper's ReCOIL goes with our recoil column, which takes the paper algorithm's place
     assert "31.0 ± 0.8 (n=3) [95.04 ± 4.48]" in md
@@ -146,7 +146,7 @@ def test_disagreement_needs_more_than_both_error_bars():
 
 
 def test_the_budget_projects_the_methods_without_a_timed_run():
-    first, second = "python benchmarks/run_cost.py", "python benchmarks/run_cost.py --algorithms ivlearn"
+    first, second = "python reproduce/table1/run_cost.py", "python reproduce/table1/run_cost.py --algorithms ivlearn"
     costs = {"steps": 20_000,
              "anchors": {first: {"algorithm": "recoil", "task": "hopper", "wall_s": 2520.0},
                          second: {"algorithm": "recoil", "task": "hopper", "wall_s": 2556.0}},

@@ -1,6 +1,6 @@
 """Transitions' views for other libraries: D4RL's flags, d3rlpy's MDPDataset, torchrl's replay
 buffer. The d3rlpy and torchrl tests run where those libraries are installed (their extras) and
-skip elsewhere; see the README's "Use with other libraries" for the environment that runs them."""
+skip elsewhere; see docs/interop.md for the environment that runs them."""
 from __future__ import annotations
 
 import dataclasses

@@ -13,7 +13,7 @@ The sweep keeps a run's last checkpoint only: an earlier one comes from a rerun 
 each checkpoint copied as it is written (a seed fixes a run's curve on a machine: the rerun's
 evaluations equal the run's to the bit, which this script's ``full`` mode checks again).
 
-    python benchmarks/frozen_values.py --run runs/sweep/recoil/hopper-random+few-expert/seed0-300000-bf16-compiled \\
+    python reproduce/table1/investigations/frozen_values.py --run runs/sweep/recoil/hopper-random+few-expert/seed0-300000-bf16-compiled \\
         --checkpoint snapshots/step-220000.pt --steps 40000
 
 Writes ``<out>/<dataset>-<run>-from<step>-<mode>.json`` (default ``results/frozen_values/recoil``).
@@ -32,7 +32,7 @@ from agents.loop import Learner
 from agents.sweep import Run, trained_learner, trained_state
 from imitate_data import atomic_write_text, load_dataset
 
-RESULTS = Path(__file__).resolve().parents[1] / "results"
+RESULTS = Path(__file__).resolve().parents[3] / "results"
 MODES = ("full", "frozen")
 
 

@@ -1,7 +1,7 @@
 """Build full-size datasets, measure them, and write the cards of datasets.md.
 
-    python benchmarks/build_datasets.py hopper-random+expert hopper-medium+expert ...
-    python benchmarks/build_datasets.py --cards-only        # re-render datasets.md
+    python scripts/datasets_card.py hopper-random+expert hopper-medium+expert ...
+    python scripts/datasets_card.py --cards-only        # re-render datasets.md
 
 For each name: wall-clock build time (sources built for an earlier name are reused and their
 time is not counted again), disk use of every Minari dataset and cache it needs, reference
@@ -86,7 +86,7 @@ def card(name: str) -> str:
         r = json.loads(result_file.read_text())
         disk = ", ".join(f"{k} {v} MB" for k, v in r["disk_mb"].items())
         lines += [
-            f"- Measured (`python benchmarks/build_datasets.py {name}`): build {r['build_seconds']} s"
+            f"- Measured (`python scripts/datasets_card.py {name}`): build {r['build_seconds']} s"
             + (f" ({r['build_cpu_seconds']} s of CPU)" if "build_cpu_seconds" in r else "") + "; "
             f"{r['offline_transitions']} offline transitions in {r['offline_episodes']} episodes "
             f"({r['expert_transitions_in_offline']} expert transitions in {r['expert_trajectories_in_offline']} trajectories), "
@@ -151,7 +151,7 @@ def zoo_table() -> str:
 HEADER = """# datasets.md: the imitate-data benchmark datasets
 
 The 12 compositions of the ReCOIL/SMODICE protocol, built locally from the package's policy zoo
-and stored as Minari datasets. Protocol (reference-facts section 1): offline mixture = all of the
+and stored as Minari datasets. Protocol (SMODICE's, reused by ReCOIL): offline mixture = all of the
 `random` (or `medium`) source, 1M transitions, plus the first N expert trajectories (N = 200,
 walker2d 100, 30 for `random+few-expert`), expert trajectories first as in SMODICE; expert split =
 the first 1000 expert transitions, also inside the mixture. Terminations and truncations are kept
@@ -168,11 +168,11 @@ observations differ, so D4RL-normalised scores are for orientation only); our ow
 instead of D4RL's; `ref_max_score` is the mean return of our expert with sampled actions (how it
 recorded the data) over 100 seeded episodes, `ref_min_score` that of uniform random actions.
 
-Numbers are written by `python benchmarks/build_datasets.py NAME...` from results/datasets/*.json.
+Numbers are written by `python scripts/datasets_card.py NAME...` from results/datasets/*.json.
 A seed fixes a dataset's bytes for one software stack (MuJoCo above all, then gymnasium, numpy and
 torch, recorded in each dataset's provenance): another MuJoCo release changes the physics slightly
-and the same seeds roll out other episodes, with other checksums and reference scores (README,
-"Guarantees"). A build's time is its wall clock, then the CPU time of the build process, which
+and the same seeds roll out other episodes, with other checksums and reference scores
+(docs/guarantees.md). A build's time is its wall clock, then the CPU time of the build process, which
 other jobs on the machine do not inflate; a name whose sources an earlier name built counts only
 its own composition.
 

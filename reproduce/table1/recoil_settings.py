@@ -1,11 +1,11 @@
 """Settings of ``recoil`` by the authors' rule, from critic-only runs (no policy, no evaluation).
 
-    python benchmarks/recoil_settings.py --tasks hopper halfcheetah walker2d ant [--steps 100000]
-    python benchmarks/recoil_settings.py --datasets walker2d-medium+expert
+    python reproduce/table1/recoil_settings.py --tasks hopper halfcheetah walker2d ant [--steps 100000]
+    python reproduce/table1/recoil_settings.py --datasets walker2d-medium+expert
 
 The released rule: start from the temperature flag's default, 1.0, and raise it through 2.5, 5,
-10, 20 (the README's ladder) until the Q functions stop diverging. V and Q never read the policy,
-so ``ReCOIL.update(train_policy=False)`` follows the V/Q trajectory of a full run, and no
+10, 20 (the released README's ladder) until the Q functions stop diverging. V and Q never read the
+policy, so ``ReCOIL.update(train_policy=False)`` follows the V/Q trajectory of a full run, and no
 evaluation return is ever looked at. For each dataset (``--tasks`` names ``<task>-random+expert``,
 where ``agents.recoil.TASK_SETTINGS`` was chosen; ``--datasets`` any other, for a cell whose
 Table 1 critics diverged under its task's setting), seed 0, settings are tried in the order
@@ -41,7 +41,7 @@ from agents.recoil import RULE_ORDER, ReCOIL, critic_diverged, critic_not_finite
 from agents.sweep import write_json
 from imitate_data import atomic_torch_save, list_datasets, load_dataset
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "results" / "recoil_settings"
 RUNS = ROOT / "runs" / "recoil_settings"
 PROBE_SIZE = 16_384  # offline transitions on which the expert's share of the policy weight is read
@@ -251,7 +251,7 @@ def main() -> None:
         if folder.name not in choices:
             choices[folder.name] = choose(folder.name, args.steps, args.record_every, args.precision, run=False)
     order = sorted(choices, key=lambda name: list_datasets().index(name))  # task by task, as Table 1
-    write_table({d: choices[d] for d in order}, "python benchmarks/recoil_settings.py --datasets " + " ".join(order)
+    write_table({d: choices[d] for d in order}, "python reproduce/table1/recoil_settings.py --datasets " + " ".join(order)
                 + f" --steps {args.steps} --record-every {args.record_every} --precision {args.precision}")
     print((RESULTS / "table.md").read_text())
 

@@ -2,7 +2,7 @@
 offline mixture (found by their ``is_expert`` provenance, which no method may train on) next to
 BC on the 1000-transition expert split that the methods get.
 
-    python benchmarks/oracle_bc.py --dataset halfcheetah-random+expert --steps 20000
+    python reproduce/table1/investigations/oracle_bc.py --dataset halfcheetah-random+expert --steps 20000
 
 If the oracle reaches the expert's score, the data, the observation pipeline and the evaluation
 are sound, and a low score of a method is about the method or its training length.

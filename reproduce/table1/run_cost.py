@@ -1,5 +1,5 @@
-"""What one Table 1 run of each method costs, before the campaign runs it (issue 17: "measure each
-method's cost per 100k steps first and write the budget").
+"""What one Table 1 run of each method costs, measured before the campaign runs it, so that its
+budget is written first.
 
 For each task, on its ``random+expert`` cell with the campaign's settings
 (``train(precision="bf16", compile=True)``, the task's defaults), it builds every algorithm and
@@ -19,7 +19,7 @@ their load varies, so every round also times the anchor, ``recoil`` on hopper, w
 100k runs (``results/runs/recoil/hopper-*``) give its real cost. A method's cost is that wall
 time times the median over rounds of its projection over the anchor's in the same round.
 
-    python benchmarks/run_cost.py [--algorithms recoil smodice oril rce bc ivlearn] [--tasks hopper ...]
+    python reproduce/table1/run_cost.py [--algorithms recoil smodice oril rce bc ivlearn] [--tasks hopper ...]
 
 It writes ``results/run_cost.json``, which ``imitate-sweep table`` shows in its budget for the
 algorithms that have no timed 100k run yet. Measurements of the algorithms and tasks not named
@@ -41,7 +41,7 @@ from agents.loop import Learner, policy_action
 from agents.table import load_results
 from imitate_data import atomic_file, load_dataset
 
-RESULTS = Path(__file__).resolve().parents[1] / "results"
+RESULTS = Path(__file__).resolve().parents[2] / "results"
 EVALUATION_EPISODES = 10 * 10 + 50  # ten periodic evaluations of 10 episodes, one final of 50
 EPISODE_STEPS = 1000
 ANCHOR = ("recoil", "hopper")
@@ -161,7 +161,7 @@ def main() -> None:
     for row in rows:
         print(f"{row['algorithm']:10s} {row['task']:12s} {1e3 * statistics.median(row['update_s']):9.2f} "
               f"{row['pretraining_s']:10.1f} {1e3 * row['env_step_s']:11.3f} {row['core_hours']:10.2f}")
-    command = "python benchmarks/run_cost.py " + " ".join(
+    command = "python reproduce/table1/run_cost.py " + " ".join(
         f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
         for k, v in vars(args).items() if k != "out")
     rows, anchors = merged(args.out, args.steps, [row | {"command": command} for row in rows], {command: {

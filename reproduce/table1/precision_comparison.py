@@ -2,7 +2,7 @@
 
     imitate-sweep run --algorithms recoil --datasets hopper-random+expert --seeds 0 1 2 --steps 20000 \
         --eval-every 5000 --precision bf16 --compile        # and again with --precision fp32
-    python benchmarks/precision_comparison.py --algorithm recoil --datasets hopper-random+expert \
+    python reproduce/table1/precision_comparison.py --algorithm recoil --datasets hopper-random+expert \
         --seeds 0 1 2 --steps 20000 --eval-every 5000 --compile
 
 Reads results/runs/ only (no training). Writes results/precision/<algorithm>-<steps>.md: per
@@ -21,7 +21,7 @@ from scipy import stats
 
 from agents.sweep import plan
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _scores(runs) -> dict | None:
@@ -49,7 +49,7 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true")
     args = parser.parse_args()
     lines = [f"# {args.algorithm}: bf16 (float32 value heads) against fp32, {args.steps} steps, seeds {args.seeds}", "",
-             "Command: `python benchmarks/precision_comparison.py --algorithm " + args.algorithm + " --datasets "
+             "Command: `python reproduce/table1/precision_comparison.py --algorithm " + args.algorithm + " --datasets "
              + " ".join(args.datasets) + f" --seeds {' '.join(map(str, args.seeds))} --steps {args.steps} "
              f"--eval-every {args.eval_every}{' --compile' if args.compile else ''}` (after the two sweeps in its docstring). "
              "Normalized score (ours: 0 random, 100 expert); mean ± std over seeds (sample std), each seed in brackets.", ""]

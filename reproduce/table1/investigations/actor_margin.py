@@ -11,7 +11,7 @@ final evaluation's episode seeds, the first ``episodes`` of them). Scale 0 is th
 itself; for a finished run its returns must equal the first ``episodes`` of the run's final
 evaluation, which the script checks against the run's result file before it writes anything.
 
-    python benchmarks/actor_margin.py --run runs/sweep/recoil/hopper-random+few-expert/seed2-300000-bf16-compiled
+    python reproduce/table1/investigations/actor_margin.py --run runs/sweep/recoil/hopper-random+few-expert/seed2-300000-bf16-compiled
 
 Writes ``<out>/<dataset>-<run>-margin.json`` (default ``results/actor_margin/<algorithm>``).
 """
@@ -29,7 +29,7 @@ from tqdm import tqdm
 from agents.sweep import FINAL_SEED_BASE, Run, restore
 from imitate_data import atomic_write_text
 
-RESULTS = Path(__file__).resolve().parents[1] / "results"
+RESULTS = Path(__file__).resolve().parents[3] / "results"
 SCALES = (0.0, 0.003, 0.01, 0.03, 0.1)
 
 

@@ -28,7 +28,7 @@ states overlap: a random hopper episode lasts about 22 steps), and the two group
 of ``log w``. For the other quantities (recoil's parts of its weights, oril's and rce's
 columns): their mean and median by provenance; for oril and rce, the histograms of ``Q``.
 
-    python benchmarks/by_provenance.py --run runs/sweep/recoil/halfcheetah-random+expert/seed0-100000-bf16-compiled
+    python reproduce/table1/by_provenance.py --run runs/sweep/recoil/halfcheetah-random+expert/seed0-100000-bf16-compiled
 
 Writes ``<out>/<dataset>-<run>.{json,png}`` (default ``results/by_provenance/<algorithm>``), with
 ``-at<step>`` after ``<run>`` for a run's checkpoint before its last step.
@@ -47,7 +47,7 @@ from agents.loop import Learner
 from agents.sweep import Run, restore
 from imitate_data import atomic_file
 
-RESULTS = Path(__file__).resolve().parents[1] / "results"
+RESULTS = Path(__file__).resolve().parents[2] / "results"
 EPISODE_STEP_BANDS = ((0, 50), (50, 200), (200, 1000))  # the start, where random and expert states overlap
 CHUNK_KEYS = ("observations", "actions", "next_observations", "terminals")
 
