@@ -1,15 +1,17 @@
-"""The README's Layout section lists every module of the tree, one line each, and nothing else."""
+"""The Layout section of docs/architecture.md lists every module of the tree, one line each, and
+nothing else; the scripts outside the packages sit where their kind says."""
 from __future__ import annotations
 
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-FOLDERS = ("imitate_data", "agents", "tests", "benchmarks")
+FOLDERS = ("imitate_data", "agents", "tests", "benchmarks", "reproduce", "scripts")
+ARCHITECTURE = ROOT / "docs" / "architecture.md"
 
 
 def listed() -> set[str]:
     """The paths the Layout section's tree names (indentation: four spaces a folder level)."""
-    text = (ROOT / "README.md").read_text()
+    text = ARCHITECTURE.read_text()
     section = text[text.index("## Layout"):].split("\n## ")[0]
     paths, stack = set(), []
     for line in section.splitlines():
@@ -27,5 +29,13 @@ def listed() -> set[str]:
 def test_the_layout_lists_every_module_and_only_modules_that_exist():
     names = listed()
     modules = {p.relative_to(ROOT).as_posix() for folder in FOLDERS for p in (ROOT / folder).rglob("*.py")}
-    assert sorted(modules - names) == [], "modules missing from the README's Layout"
+    assert sorted(modules - names) == [], "modules missing from the Layout of docs/architecture.md"
     assert sorted(p for p in names if not (ROOT / p).exists()) == [], "the Layout names what does not exist"
+
+
+def test_benchmarks_are_speed_benchmarks_and_no_script_reaches_into_tests():
+    """benchmarks/ holds the bench_*.py speed benchmarks only; no script outside the packages puts
+    tests/ on sys.path (what they share with the tests is imitate_data.testing)."""
+    assert sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if not p.name.startswith("bench_")) == []
+    scripts = [p for folder in ("benchmarks", "reproduce", "scripts") for p in (ROOT / folder).rglob("*.py")]
+    assert scripts and [p.relative_to(ROOT).as_posix() for p in scripts if "sys.path" in p.read_text()] == []
