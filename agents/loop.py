@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from imitate_data.progress import progress_bar
+from imitate_data import progress_bar
 
 from agents import checkpoint as checkpoints
 from agents.algorithm import Algorithm

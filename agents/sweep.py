@@ -345,7 +345,7 @@ def run_sweep(runs: list[Run], *, address: str | None = None, max_retries: int =
     """Run every unfinished run as one Ray task (``num_cpus=1``) and write each result as it
     arrives; returns (finished now, failed with their errors). Starts a local Ray on every core,
     or joins ``address`` (``auto``, ``ray://host:10001``), unless Ray is already initialised."""
-    from imitate_data.progress import progress_bar
+    from imitate_data import progress_bar
 
     ray = _import_ray()
     problems = [p for p in map(conflict, runs) if p]
