@@ -468,14 +468,16 @@ def _status_line(state: str, algorithm: str, dataset: str, stem: str, results_ro
 
 # -- command line ------------------------------------------------------------------------------
 
-def _choose(given: list[str], universe: list[str], what: str) -> list[str]:
+def _choose(given: list[str], universe: list[str], what: str, known: list[str] | None = None) -> list[str]:
+    """``given`` checked against ``known`` (default ``universe``); ``["all"]``: the ``universe``."""
     if given == ["all"]:
         return list(universe)
+    known = known or universe
     for name in given:
-        if name not in universe:
-            close = difflib.get_close_matches(name, universe, n=3, cutoff=0.4)
+        if name not in known:
+            close = difflib.get_close_matches(name, known, n=3, cutoff=0.4)
             raise ValueError(f"unknown {what} {name!r}" + (f"; did you mean {', '.join(close)}?" if close else "")
-                             + f" ({what}s: all, {', '.join(universe)})")
+                             + f" ({what}s: all, {', '.join(known)})")
     return list(dict.fromkeys(given))
 
 
@@ -483,7 +485,8 @@ def plan(algorithms: list[str], datasets: list[str], seeds: list[int], steps: in
     """The runs of a sweep (``settings``: the other fields of ``Run``), checked before anything
     starts: names, --set options, protocol."""
     algorithms = _choose(algorithms, list(ALGORITHMS), "algorithm")
-    datasets = _choose(datasets, list_datasets(), "dataset")
+    # "all" stays Table 1's twelve; a goal-conditioned dataset runs when named.
+    datasets = _choose(datasets, list_datasets(), "dataset", list_datasets("all"))
     first = Run(algorithms[0], datasets[0], seeds[0], steps, **settings)
     for name in algorithms:
         make_config(ALGORITHMS[name], first.options)  # an unknown --set option fails here, once

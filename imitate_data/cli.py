@@ -12,7 +12,7 @@ from imitate_data import sources, storage
 from imitate_data.dataset import load_dataset, load_splits, make_ready
 from imitate_data.envs import EnvironmentUnavailable
 from imitate_data.errors import DatasetError
-from imitate_data.registry import DatasetSizes
+from imitate_data.registry import SUITES, DatasetSizes
 
 
 def _disk_mb(dataset_id: str) -> float:
@@ -26,7 +26,7 @@ def cmd_list(args: argparse.Namespace) -> int:
     broken: list[str] = []
     for imported in (False, True):
         lines = [line for source in sources.SOURCES.values() if source.imported == imported
-                 for line in source.listed(args.sizes, broken)]
+                 for line in source.listed(args.sizes, broken, args.suite)]
         if imported and lines:
             print("\nimported (--source):")
         for line in lines:
@@ -126,7 +126,10 @@ def cmd_export(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="imitate-data", description="Offline imitation benchmark datasets.")
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("list", help="the 12 datasets and whether each is built").set_defaults(func=cmd_list)
+    p = sub.add_parser("list", help="the 12 datasets and whether each is built (--suite: the goal-conditioned ones)")
+    p.add_argument("--suite", choices=[*SUITES, "all"], default="locomotion",
+                   help="locomotion (the 12 of Table 1, default), goal-conditioned (PointMaze, Fetch) or all")
+    p.set_defaults(func=cmd_list)
     p = sub.add_parser("build", help="record and compose datasets from the policy zoo (or import them: --source)")
     p.add_argument("names", nargs="+")
     p.add_argument("--force", action="store_true", help="re-record (or re-import) the sources too")

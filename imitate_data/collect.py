@@ -17,6 +17,7 @@ import signal
 import zlib
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Iterator
 
 import gymnasium as gym
@@ -24,6 +25,7 @@ from gymnasium.envs.registration import EnvSpec
 import numpy as np
 from tqdm import tqdm
 
+from imitate_data.envs import make_env, success_flag
 from imitate_data.episode import Episode
 from imitate_data.registry import MAX_EPISODE_STEPS
 
@@ -63,7 +65,7 @@ def rollout(env: gym.Env, policy: Policy, seed: int, rng: np.random.Generator,
     t = 0
     while t < steps:
         action = policy(obs, rng)
-        obs, reward, terminated, truncated, _ = env.step(action)
+        obs, reward, terminated, truncated, info = env.step(action)
         actions[t], rewards[t], observations[t + 1] = action, reward, obs
         t += 1
         if terminated or truncated:
@@ -73,8 +75,10 @@ def rollout(env: gym.Env, policy: Policy, seed: int, rng: np.random.Generator,
     terminations[-1] = terminated
     # Not ended by the environment: cut by the step budget, which is a truncation too.
     truncations[-1] = truncated or not terminated
+    # A cut episode has no outcome (nor has it in a pool, which cuts a whole episode afterwards: _cut).
+    success = success_flag(info) if terminated or truncated else None
     return Episode(observations[: t + 1].copy(), actions[:t].copy(), rewards[:t].copy(),
-                   terminations, truncations, seed)
+                   terminations, truncations, seed, success)
 
 
 def collect(env: gym.Env, policy: Policy, base: int, *, steps: int | None = None,
@@ -146,7 +150,7 @@ def _rollout_chunk(spec: EnvSpec, policy: Policy, base: int, first: int, count: 
     """Episodes ``first .. first + count - 1`` of the stream ``base``, whole (run in a worker)."""
     env = next((made for known, made in _WORKER_ENVS if known == spec), None)
     if env is None:
-        env = gym.make(spec)
+        env = make_env(spec)  # a fresh interpreter: through envs, which mends what it knows of the robotics envs
         _WORKER_ENVS.append((spec, env))
     scratch = _Scratch(env)
     return [rollout(env, policy, episode_seed(base, k), np.random.default_rng([base, k]), None, scratch)
@@ -203,12 +207,31 @@ class WorkerPool(ProcessPoolExecutor):
                              "(e.g. --jobs 2 on a machine with two free cores).")
 
 
+@dataclass(frozen=True)
+class Outcome:
+    """What a policy achieves over some episodes: their mean undiscounted return and the fraction
+    that ended at the goal (None where the environment reports no success)."""
+
+    mean_return: float
+    success_rate: float | None
+
+    @classmethod
+    def of(cls, episodes: list[Episode]) -> Outcome:
+        """Of ``episodes``; the success rate counts those that have an outcome (not cut short)."""
+        flags = [e.success for e in episodes if e.success is not None]
+        return cls(float(np.mean([e.episode_return for e in episodes])), float(np.mean(flags)) if flags else None)
+
+
+def evaluate(env: gym.Env, policy: Policy, base: int, episodes: int, progress: bool = True,
+             desc: str = "evaluate", pool: WorkerPool | None = None) -> Outcome:
+    """The ``Outcome`` of ``episodes`` seeded episodes (for the reference scores)."""
+    return Outcome.of(collect(env, policy, base, episodes=episodes, progress=progress, desc=desc, pool=pool))
+
+
 def mean_return(env: gym.Env, policy: Policy, base: int, episodes: int, progress: bool = True,
                 desc: str = "evaluate", pool: WorkerPool | None = None) -> float:
     """Mean undiscounted return over ``episodes`` seeded episodes (for the reference scores)."""
-    returns = [e.episode_return for e in collect(env, policy, base, episodes=episodes,
-                                                  progress=progress, desc=desc, pool=pool)]
-    return float(np.mean(returns))
+    return evaluate(env, policy, base, episodes, progress, desc, pool).mean_return
 
 
 def episode_returns(env: gym.Env, act: Callable[[np.ndarray], np.ndarray], episodes: int,

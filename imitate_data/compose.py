@@ -105,8 +105,10 @@ def _expert_split_episodes(expert_id: str, steps: int) -> list[Episode]:
             truncations = data["truncations"][:take].copy()
             if take < len(data["rewards"]):
                 truncations[-1] = True  # cut here by the split's size
+            success = group.attrs.get("success") if take == len(data["rewards"]) else None  # a cut one has none
             out.append(Episode(data["observations"][: take + 1], data["actions"][:take], data["rewards"][:take],
-                               data["terminations"][:take], truncations, int(group.attrs["seed"])))
+                               data["terminations"][:take], truncations, int(group.attrs["seed"]),
+                               None if success is None else bool(success)))
             total += take
             if total == steps:
                 return out

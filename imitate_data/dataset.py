@@ -49,6 +49,13 @@ class ImitationDataset:
         return self._scores()[1]
 
     @property
+    def observation_layout(self) -> dict[str, list[int]] | None:
+        """Where each entry of a goal-conditioned task's Dict observations lies in the flat state
+        that ``offline``, ``expert`` and ``make_env()`` hold, ``{entry: [start, stop]}``; None for
+        tasks observed as flat vectors."""
+        return self.metadata["imitate_data"].get("observation_layout")
+
+    @property
     def source(self) -> str:
         """Where the data came from: 'zoo' (ours), 'd4rl' or 'minari'."""
         return self.metadata["imitate_data"].get("source", sources.DEFAULT)

@@ -14,14 +14,17 @@ from __future__ import annotations
 
 import inspect
 import math
+import types
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from gymnasium.envs.registration import EnvSpec, WrapperSpec
 
 KITCHEN_ENV = "FrankaKitchen-v1"
+ROBOTICS_PACKAGE = "gymnasium_robotics.envs."
 # Packages whose registered environments datasets may name (entry points of the *registry*).
-ALLOWED_PACKAGES = ("gymnasium.envs.mujoco.", "gymnasium_robotics.envs.")
+ALLOWED_PACKAGES = ("gymnasium.envs.mujoco.", ROBOTICS_PACKAGE)
 # Wrappers a recorded spec may carry (read_minari adds these to pick the state of a Dict observation).
 ALLOWED_WRAPPERS = {
     "FilterObservation": ("gymnasium.wrappers.transform_observation:FilterObservation", {"filter_keys"}),
@@ -30,6 +33,8 @@ ALLOWED_WRAPPERS = {
 # Constructor arguments that name files or take objects: never taken from data (unless equal to the default).
 FORBIDDEN_KWARGS = ("xml_file", "model_path", "fullpath", "observation_space")
 MAX_RECORDED_TIME_LIMIT = 1_000_000  # the largest max_episode_steps a recorded spec may ask for
+# The info entries in which goal-conditioned environments report success: Fetch's, then the mazes'.
+SUCCESS_KEYS = ("is_success", "success")
 
 
 class EnvironmentUnavailable(RuntimeError):
@@ -173,6 +178,42 @@ def safe_request(env: str | EnvSpec) -> tuple[str, dict, int | None, list[tuple[
     return spec.id, _check_kwargs(spec, env.kwargs or {}), steps, _check_wrappers(env.id, env.additional_wrappers)
 
 
+def success_flag(info: dict) -> bool | None:
+    """Whether a step reached the goal, as a goal-conditioned environment's ``info`` says (None:
+    the environment reports no success)."""
+    for key in SUCCESS_KEYS:
+        if key in info:
+            return bool(info[key])
+    return None
+
+
+class _PlainJointTypes:
+    """The ``mujoco`` module with its joint types as plain ints (see ``_mend_robotics``)."""
+
+    def __init__(self, module: types.ModuleType):
+        self._module = module
+        self.mjtJoint = types.SimpleNamespace(**{name: int(value) for name, value in module.mjtJoint.__members__.items()})
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._module, name)
+
+
+def _mend_robotics() -> None:
+    """gymnasium-robotics 1.4 asserts ``model.jnt_type[j] in (mjJNT_HINGE, mjJNT_SLIDE)`` where it
+    reads or sets a joint's state, which fails for every joint with mujoco 4: its enum members no
+    longer equal numpy integers from the left of ``==``, the side ``in`` compares from (``jnt_type[j]
+    == member`` still holds). Fetch then fails while it is made and FrankaKitchen at its reset. Where
+    that comparison fails, gymnasium-robotics' joint helpers are given a view of mujoco whose joint
+    types are plain ints: the same numbers, so nothing they compute changes."""
+    import mujoco
+    from gymnasium_robotics.utils import mujoco_utils
+
+    joint = mujoco.mjtJoint
+    if np.int32(int(joint.mjJNT_SLIDE)) not in (joint.mjJNT_HINGE, joint.mjJNT_SLIDE) and \
+            not isinstance(mujoco_utils.mujoco, _PlainJointTypes):
+        mujoco_utils.mujoco = _PlainJointTypes(mujoco)
+
+
 def make_env(env: str | EnvSpec, **kwargs) -> gym.Env:
     """``gym.make`` of a registered task (an id, or a recorded ``EnvSpec`` checked by
     ``safe_request``; ``kwargs`` are the caller's own and pass through), with the failures known
@@ -181,6 +222,8 @@ def make_env(env: str | EnvSpec, **kwargs) -> gym.Env:
     name = env if isinstance(env, str) else getattr(env, "id", env)
     env_id, recorded, max_steps, wrappers = safe_request(env)
     try:
+        if gym.registry[env_id].entry_point.startswith(ROBOTICS_PACKAGE):
+            _mend_robotics()
         made = gym.make(env_id, max_episode_steps=max_steps, **{**recorded, **kwargs})
         for wrapper, wrapper_kwargs in wrappers:
             made = wrapper(made, **wrapper_kwargs)

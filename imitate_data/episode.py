@@ -20,6 +20,9 @@ class Episode:
     terminations: np.ndarray  # bool [T]
     truncations: np.ndarray  # bool [T]
     seed: int
+    # Whether the last step reached the goal, where the environment says (goal-conditioned tasks) and
+    # the episode ended as the environment ended it; None otherwise (a cut episode, locomotion).
+    success: bool | None = None
 
     def __len__(self) -> int:
         return len(self.rewards)

@@ -1,4 +1,5 @@
-"""Policies that generate data: uniform random actions and the zoo's tanh-Gaussian actors.
+"""Policies that generate data: uniform random actions, the zoo's tanh-Gaussian actors, and the
+scripted experts of the goal-conditioned tasks (``experts``).
 
 A policy maps one observation to one action, given a numpy ``Generator`` that supplies all its
 randomness, so a seed fixes every action it takes. Zoo actors are stored as float32 state
@@ -16,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from imitate_data import experts, goals
 from imitate_data.files import sha256_file
 from imitate_data.nn import LOG_STD_MAX, LOG_STD_MIN, gaussian_log_density, tanh_log_det
 
@@ -121,12 +123,15 @@ def load_policy(task: str, level: str, env_action_space=None, deterministic: boo
     """The data-generating policy of ``level`` for ``task``.
 
     ``random`` needs ``env_action_space``; ``medium``/``expert`` load the shipped checkpoint,
-    verify its sha256 against ``zoo.json`` and fail with the missing file's name if absent.
+    verify its sha256 against ``zoo.json`` and fail with the missing file's name if absent; those
+    of a goal-conditioned task are scripted (``experts``), made for the task's environment.
     """
     if level == "random":
         if env_action_space is None:
             raise ValueError("the random policy needs the environment's action space")
         return UniformRandomPolicy(env_action_space.low, env_action_space.high)
+    if goals.is_goal_task(task):
+        return experts.policy(task, level, goals.make_env(task))
     path = checkpoint_path(task, level)
     entry = zoo_manifest().get(task, {}).get(level)
     if not path.exists() or entry is None:
@@ -148,7 +153,10 @@ def load_policy(task: str, level: str, env_action_space=None, deterministic: boo
 
 
 def policy_hash(task: str, level: str) -> str | None:
-    """The sha256 recorded for a zoo checkpoint (None for the random policy)."""
+    """The sha256 recorded for a zoo checkpoint (None for the random policy); for a scripted
+    policy, that of its code."""
     if level == "random":
         return None
+    if goals.is_goal_task(task):
+        return experts.code_sha256()
     return zoo_manifest().get(task, {}).get(level, {}).get("sha256")

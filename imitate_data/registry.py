@@ -31,24 +31,44 @@ D4RL_REF_SCORES: dict[str, tuple[float, float]] = {
     "ant": (-325.6, 3879.7),
 }
 
+# Goal-conditioned tasks of gymnasium-robotics, recorded from scripted experts (``experts``), with
+# Dict observations kept in the data and a flat state for learners (``goals``).
+GOAL_TASKS: dict[str, str] = {
+    "pointmaze-umaze": "PointMaze_UMaze-v3",
+    "pointmaze-medium": "PointMaze_Medium-v3",
+    "pointmaze-large": "PointMaze_Large-v3",
+    "fetch-reach": "FetchReach-v4",
+    "fetch-push": "FetchPush-v4",
+}
+# The groups ``list_datasets`` names; "locomotion" (the papers' Table 1) is what callers get by default.
+SUITES: dict[str, dict[str, str]] = {"locomotion": TASKS, "goal-conditioned": GOAL_TASKS}
+
 LEVELS = ("random", "medium", "expert")
 
 
 def unknown_task_error(task: str) -> ValueError:
-    close = difflib.get_close_matches(task, TASKS, n=3, cutoff=0.4)
+    known = [*TASKS, *GOAL_TASKS]
+    close = difflib.get_close_matches(task, known, n=3, cutoff=0.4)
     hint = f" Did you mean {', '.join(close)}?" if close else ""
-    return ValueError(f"Unknown task {task!r}; known tasks: {', '.join(TASKS)}.{hint}")
+    return ValueError(f"Unknown task {task!r}; known tasks: {', '.join(known)}.{hint}")
 
 
 def env_id(task: str) -> str:
     try:
-        return TASKS[task]
+        return TASKS[task] if task in TASKS else GOAL_TASKS[task]
     except KeyError:
         raise unknown_task_error(task) from None
 
 
-# Expert trajectories in the `+expert` mixtures: 200, but 100 for walker2d (SMODICE protocol).
-PROTOCOL_EXPERT_TRAJECTORIES = {"hopper": 200, "halfcheetah": 200, "walker2d": 100, "ant": 200}
+# Expert trajectories in the `+expert` mixtures: 200, but 100 for walker2d (SMODICE protocol); 200
+# for the goal-conditioned tasks too (their episodes are 50 to 800 steps long, not 1000).
+PROTOCOL_EXPERT_TRAJECTORIES = {"hopper": 200, "halfcheetah": 200, "walker2d": 100, "ant": 200,
+                                **{task: 200 for task in GOAL_TASKS}}
+# Transitions of each `random` and `medium` source of a goal-conditioned task, so that a build of one
+# task stays within a few minutes of one core (Fetch steps about 1.5k times a second here, PointMaze
+# about 15k; locomotion keeps the protocol's 1M).
+PROTOCOL_OFFLINE_STEPS = {"pointmaze-umaze": 500_000, "pointmaze-medium": 500_000, "pointmaze-large": 500_000,
+                          "fetch-reach": 100_000, "fetch-push": 100_000}
 
 
 class InputTypeError(TypeError, ValueError):
@@ -80,7 +100,7 @@ class DatasetSizes:
     any other value gives the datasets their own Minari namespace (see ``namespace``), so a
     small test build can never be loaded under a canonical name."""
 
-    offline_steps: int = 1_000_000  # transitions in each `random` and `medium` source
+    offline_steps: int = 1_000_000  # transitions in each `random` and `medium` source (see offline_steps_of)
     expert_trajectories: int | None = None  # None: the protocol's 200 (walker2d: 100)
     few_expert_trajectories: int = 30
     expert_split_steps: int = 1000
@@ -114,6 +134,14 @@ class DatasetSizes:
                                  f"{', '.join(cls.__dataclass_fields__)}")
             fields[key.strip()] = int(value)
         return cls(**fields)
+
+    def offline_steps_of(self, task: str) -> int:
+        """Transitions in each `random` and `medium` source of ``task``: ``offline_steps``, except
+        that a goal-conditioned task reads the default (the locomotion protocol's 1M) as its own
+        protocol's size (``PROTOCOL_OFFLINE_STEPS``)."""
+        if self.offline_steps == DatasetSizes.offline_steps:
+            return PROTOCOL_OFFLINE_STEPS.get(task, self.offline_steps)
+        return self.offline_steps
 
     def n_expert(self, task: str, level: str) -> int:
         """Expert trajectories mixed into the offline split for ``level`` (expert or few-expert)."""
@@ -174,15 +202,20 @@ def source_id(task: str, level: str, sizes: DatasetSizes) -> str:
 
 COMPOSITIONS: dict[str, Composition] = {
     c.name: c
-    for task in TASKS
+    for tasks in SUITES.values() for task in tasks
     for c in (Composition(task, "random", "expert"), Composition(task, "medium", "expert"),
               Composition(task, "random", "few-expert"))
 }
 
 
-def list_datasets() -> list[str]:
-    """The names ``load_dataset`` accepts (each also with a ``-v0`` suffix)."""
-    return list(COMPOSITIONS)
+def list_datasets(suite: str = "locomotion") -> list[str]:
+    """The names ``load_dataset`` accepts (each also with a ``-v0`` suffix) in ``suite``:
+    "locomotion" (the 12 of the papers' Table 1, the default, which sweeps and tables read as
+    "all"), "goal-conditioned" (PointMaze and Fetch) or "all" (both)."""
+    if suite != "all" and suite not in SUITES:
+        raise ValueError(f"suite={suite!r}: the suites are {', '.join(map(repr, SUITES))} and 'all'.")
+    tasks = [task for name, group in SUITES.items() if suite in ("all", name) for task in group]
+    return [name for name, c in COMPOSITIONS.items() if c.task in tasks]
 
 
 def parse_name(name: str) -> Composition:

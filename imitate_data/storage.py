@@ -166,10 +166,30 @@ def spaces_of(dataset_id: str, root: Path | None = None) -> EnvSpaces:
 
 def stored_space(space: gym.Space) -> gym.Space:
     """``space`` as the data is stored: a floating ``Box`` becomes float32, the dtype of every
-    observation and action written here (MuJoCo declares float64 observations)."""
+    observation and action written here (MuJoCo declares float64 observations), in a ``Dict`` too."""
+    if isinstance(space, gym.spaces.Dict):
+        return gym.spaces.Dict({key: stored_space(sub) for key, sub in space.spaces.items()})
     if isinstance(space, gym.spaces.Box) and np.issubdtype(space.dtype, np.floating) and space.dtype != np.float32:
         return gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), space.shape, np.float32)
     return space
+
+
+def observation_layout(space: gym.Space) -> dict[str, list[int]] | None:
+    """Where each entry of a ``Dict`` of flat boxes lies in its flat state, ``{key: [start, stop]}``
+    (None for any other space). The flat state is ``gymnasium.spaces.flatten``'s: the entries side
+    by side in the Dict's key order, which Gymnasium sorts and HDF5 lists groups in, so that a
+    Dict episode is read back flat (``read_episode``) in the same order."""
+    if not isinstance(space, gym.spaces.Dict):
+        return None
+    keys = list(space.spaces)
+    if keys != sorted(keys) or not all(isinstance(sub, gym.spaces.Box) and len(sub.shape) == 1
+                                       for sub in space.spaces.values()):
+        raise DatasetError(f"Dict observations are stored only as flat boxes in sorted key order, not {space}.")
+    layout, start = {}, 0
+    for key in keys:
+        layout[key] = [start, start + space[key].shape[0]]
+        start += space[key].shape[0]
+    return layout
 
 
 def missing_sources(dataset_id: str, root: Path | None = None) -> list[str]:
@@ -209,16 +229,24 @@ def write_minari_dataset(dataset_id: str, env: EnvLike, metadata: dict,
         storage = MinariStorage.new(data, observation_space=stored_space(env.observation_space),
                                     action_space=stored_space(env.action_space), env_spec=env.spec)
         digests: list[str] = []
+        layout = observation_layout(env.observation_space)
         with h5py.File(data / "main_data.hdf5", "w", track_order=True) as f:
             if episodes is not None:
                 for i, (episode, source) in enumerate(zip(episodes, sources, strict=True)):
                     group = f.create_group(f"episode_{i}")
                     for key in EPISODE_KEYS:
-                        group.create_dataset(key, data=getattr(episode, key))
+                        if key == "observations" and layout is not None:  # flat in memory, a Dict on disk
+                            entries = group.create_group(key)
+                            for entry, (start, stop) in layout.items():
+                                entries.create_dataset(entry, data=episode.observations[:, start:stop])
+                        else:
+                            group.create_dataset(key, data=getattr(episode, key))
                     group.create_group("infos")  # Minari gives infos=None without it
                     sha = episode_digest(*(getattr(episode, key) for key in EPISODE_KEYS))
                     group.attrs.update({"id": i, "seed": episode.seed, "total_steps": len(episode),
                                         "source": source, "sha256": sha})
+                    if episode.success is not None:
+                        group.attrs["success"] = episode.success
                     digests.append(sha)
                 total_steps = sum(len(e) for e in episodes)
             else:
@@ -244,7 +272,8 @@ def write_minari_dataset(dataset_id: str, env: EnvLike, metadata: dict,
 # checksum existed have none; their scores are still validated and compared with their sources'.
 METADATA_CHECKED = ("dataset_id", "total_episodes", "total_steps", "content_sha256", "observation_space",
                     "action_space", "env_spec", "ref_min_score", "ref_max_score", "d4rl_ref_min_score",
-                    "d4rl_ref_max_score", "num_episodes_average_score", "imitate_data")
+                    "d4rl_ref_max_score", "num_episodes_average_score", "ref_min_success_rate",
+                    "ref_max_success_rate", "imitate_data")
 _REQUIRED = {"content_sha256": str, "total_steps": int, "total_episodes": int}
 
 
@@ -324,7 +353,15 @@ def open_hdf5(dataset_id: str, root: Path | None = None) -> Iterator[h5py.File]:
 
 
 def read_episode(group: h5py.Group) -> dict[str, np.ndarray]:
-    return {key: group[key][()] for key in EPISODE_KEYS}
+    """An episode's arrays; Dict observations come back as their flat state (``observation_layout``)."""
+    episode = {}
+    for key in EPISODE_KEYS:
+        item = group[key]
+        if isinstance(item, h5py.Group):
+            episode[key] = np.concatenate([item[entry][()] for entry in sorted(item)], axis=1)
+        else:
+            episode[key] = item[()]
+    return episode
 
 
 def structure_problem(dataset_id: str, metadata: dict, root: Path | None = None) -> str | None:

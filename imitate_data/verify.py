@@ -7,6 +7,7 @@ splits against their sources, and the transition cache against its manifest.
 """
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
@@ -16,7 +17,10 @@ from imitate_data.registry import DatasetSizes
 
 
 def _inside(space, array: np.ndarray) -> bool:
-    """``space.contains`` for every row at once (Box: castable dtype, shape, bounds)."""
+    """``space.contains`` for every row at once (Box: castable dtype, shape, bounds; a Dict of
+    boxes: its flat state, as ``storage.read_episode`` reads it)."""
+    if isinstance(space, gym.spaces.Dict):
+        space = gym.spaces.flatten_space(space)
     return (np.can_cast(array.dtype, space.dtype) and array.shape[1:] == space.shape
             and bool(np.all(array >= space.low)) and bool(np.all(array <= space.high)))
 

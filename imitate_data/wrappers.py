@@ -6,12 +6,14 @@ from dataclasses import replace
 import gymnasium as gym
 import numpy as np
 
+from imitate_data.envs import success_flag
 from imitate_data.transitions import Transitions
 
 
 class NormalizedScore(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Adds ``episode_return`` and ``normalized_score`` (0 = random, 100 = expert) to ``info``
-    on the step that ends an episode."""
+    on the step that ends an episode, and ``episode_success`` where the environment reports
+    whether it reached its goal (the goal-conditioned tasks)."""
 
     def __init__(self, env: gym.Env, ref_min_score: float, ref_max_score: float):
         gym.utils.RecordConstructorArgs.__init__(self, ref_min_score=ref_min_score, ref_max_score=ref_max_score)
@@ -32,6 +34,8 @@ class NormalizedScore(gym.Wrapper, gym.utils.RecordConstructorArgs):
             info = {**info, "episode_return": self._return,
                     "normalized_score": 100.0 * (self._return - self.ref_min_score)
                     / (self.ref_max_score - self.ref_min_score)}
+            if (success := success_flag(info)) is not None:
+                info["episode_success"] = success
         return obs, reward, terminated, truncated, info
 
 

@@ -18,7 +18,7 @@ from typing import Callable, Protocol
 import gymnasium as gym
 
 from imitate_data import storage
-from imitate_data.collect import WorkerPool, base_seed, mean_return
+from imitate_data.collect import Outcome, WorkerPool, base_seed, evaluate
 from imitate_data.compose import SplitRecipe, metadata_problem
 from imitate_data.policies import UniformRandomPolicy
 from imitate_data.registry import Composition, DatasetSizes
@@ -78,9 +78,10 @@ class Source(Protocol):
         """The cheapest command that repairs a composition whose ``damaged`` sources (ids; ``[None]``
         when its record is unreadable) are named by ``verify`` (``plan``: ``recorded``'s, or None)."""
 
-    def listed(self, sizes: DatasetSizes, broken: list[str]) -> list[str]:
-        """``imitate-data list``'s lines for this source; a composition that cannot be read is
-        shown as broken and why is appended to ``broken``."""
+    def listed(self, sizes: DatasetSizes, broken: list[str], suite: str = "locomotion") -> list[str]:
+        """``imitate-data list``'s lines for this source (our own compositions: those of ``suite``,
+        see ``registry.list_datasets``); a composition that cannot be read is shown as broken and
+        why is appended to ``broken``."""
 
     def info(self, comp: Composition, metadata: dict) -> dict:
         """What ``imitate-data info`` adds for a split of this source (``metadata``: the offline split's)."""
@@ -141,13 +142,19 @@ def source_problem(sid: str, fmt: int, absent: str, format_words: tuple[str, str
     return current(recorded)
 
 
+def random_policy_outcome(env: gym.Env, task: str, sizes: DatasetSizes, progress: bool,
+                          pool: WorkerPool | None = None) -> Outcome:
+    """What uniform random actions (D4RL's random level) achieve over ``sizes.reference_episodes``
+    episodes seeded from ``(task, sizes.seed)``: its mean return is ref_min_score as measured here."""
+    policy = UniformRandomPolicy(env.action_space.low, env.action_space.high)
+    return evaluate(env, policy, base_seed(task, "reference", "random", sizes.seed), sizes.reference_episodes,
+                    progress, desc=f"{task} ref_min_score (random)", pool=pool)
+
+
 def random_policy_return(env: gym.Env, task: str, sizes: DatasetSizes, progress: bool,
                          pool: WorkerPool | None = None) -> float:
-    """ref_min_score as measured here: the mean return of uniform random actions (D4RL's random
-    level) over ``sizes.reference_episodes`` episodes seeded from ``(task, sizes.seed)``."""
-    policy = UniformRandomPolicy(env.action_space.low, env.action_space.high)
-    return mean_return(env, policy, base_seed(task, "reference", "random", sizes.seed), sizes.reference_episodes,
-                       progress, desc=f"{task} ref_min_score (random)", pool=pool)
+    """ref_min_score as measured here (``random_policy_outcome``)."""
+    return random_policy_outcome(env, task, sizes, progress, pool).mean_return
 
 
 def checked_scores(low: float, high: float, where: str, fix: str) -> tuple[float, float]:

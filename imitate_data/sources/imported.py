@@ -353,7 +353,7 @@ class ImportedSource:
                 broken.append(f"{offline}: {e}")
         return plans
 
-    def listed(self, sizes: DatasetSizes, broken: list[str]) -> list[str]:
+    def listed(self, sizes: DatasetSizes, broken: list[str], suite: str = "locomotion") -> list[str]:
         lines = []
         for plan in self.found(broken):
             try:

@@ -4,6 +4,11 @@ Sources (``imitate/<task>/{random,medium,expert}-v0``) are recorded from the zoo
 are the authority: one whose zoo policy changed is stale and must be re-recorded (``--force``).
 Splits (``imitate/<task>/<offline>-<expert>/{offline,expert}-v0``) and their caches follow from
 them (``compose``). Everything of one task is built under one file lock.
+
+The goal-conditioned tasks (``registry.GOAL_TASKS``) are recorded the same way, from the scripted
+policies of ``experts`` (the sha256 of their code stands for a checkpoint's), in the flat
+environment of ``goals``; their Minari data keep the Dict observations, and their reference
+entries add the random and expert policies' success rates.
 """
 from __future__ import annotations
 
@@ -14,14 +19,15 @@ from dataclasses import asdict
 
 import gymnasium as gym
 
-from imitate_data import compose, policies, storage
-from imitate_data.collect import WorkerPool, base_seed, collect, mean_return
+from imitate_data import compose, experts, goals, policies, storage
+from imitate_data.collect import Outcome, WorkerPool, base_seed, collect, evaluate
 from imitate_data.compose import SplitRecipe
 from imitate_data.errors import DatasetError
 from imitate_data.registry import (D4RL_REF_SCORES, MAX_EPISODE_STEPS, Composition, DatasetSizes, env_id,
                                    list_datasets, parse_name, source_id)
-from imitate_data.sources.base import (Inputs, Plan, checked_scores, package_version, random_policy_return,
+from imitate_data.sources.base import (Inputs, Plan, checked_scores, package_version, random_policy_outcome,
                                        sizes_argument, software_versions, source_problem)
+from imitate_data.storage import EnvLike
 
 FORMAT = 0
 LEVEL_ALGORITHMS = {
@@ -29,6 +35,24 @@ LEVEL_ALGORITHMS = {
     "medium": "SAC actor stopped at about 1/3 of the expert's return (imitate-data zoo), sampled actions",
     "expert": "SAC actor, best evaluation (imitate-data zoo), sampled actions",
 }
+
+
+SUCCESS_RATES = ("ref_min_success_rate", "ref_max_success_rate")  # beside ref_min_score / ref_max_score
+
+
+def _env(task: str) -> gym.Env:
+    """The environment that records ``task`` (and that ``make_env`` gives): flat observations for a
+    goal-conditioned task."""
+    return goals.make_env(task) if goals.is_goal_task(task) else gym.make(env_id(task))
+
+
+def _spaces(task: str, env: gym.Env) -> EnvLike:
+    """What the Minari data of ``task`` recorded in ``env`` declare (a goal-conditioned task's: Dict observations)."""
+    return goals.data_spaces(env) if goals.is_goal_task(task) else env
+
+
+def _algorithm(task: str, level: str) -> str:
+    return experts.summary(task, level) if goals.is_goal_task(task) and level != "random" else LEVEL_ALGORITHMS[level]
 
 
 def recipe(comp: Composition, sizes: DatasetSizes) -> SplitRecipe:
@@ -107,65 +131,83 @@ def build(comp: Composition, sizes: DatasetSizes = DatasetSizes(), *, progress: 
                 for level, verb in missing:
                     _record_source(comp.task, level, sizes, zoo, progress, pool, verb)
         rec = recipe(comp, sizes)
-        ref = storage.reference_scores(storage.read_metadata(rec.offline_source), rec.offline_source)
-        compose.compose_splits(rec, gym.make(env_id(comp.task)),
+        ref = _reference_entries(storage.read_metadata(rec.offline_source), rec.offline_source)
+        spaces = _spaces(comp.task, _env(comp.task))
+        compose.compose_splits(rec, spaces,
                                {**_common_metadata(comp.task, sizes, ref),
                                 "algorithm_name": "composition of imitate-data sources"},
-                               _provenance(comp.task, sizes), progress,
+                               _provenance(comp.task, sizes, spaces), progress,
                                f"Rebuild with {rebuild_hint(comp.name, sizes)}.")
 
 
 def bytes_needed(comp: Composition, sizes: DatasetSizes) -> int:
     """About the disk a build of ``comp`` still needs (an upper bound: expert episodes counted at
     their time limit): sources not yet recorded, then both splits' transition caches."""
-    env = gym.make(env_id(comp.task))
+    env = _env(comp.task)
     obs, act = env.observation_space.shape[0], env.action_space.shape[0]
     env.close()
     source_row, cache_row = (obs + act + 1) * 4 + 2, (2 * obs + act + 1) * 4 + 3  # float32 fields, bool flags
     expert_steps = sizes.expert_source_trajectories(comp.task) * MAX_EPISODE_STEPS
-    need = sum(steps * source_row for level, steps in ((comp.offline_level, sizes.offline_steps), ("expert", expert_steps))
+    offline_steps = sizes.offline_steps_of(comp.task)
+    need = sum(steps * source_row for level, steps in ((comp.offline_level, offline_steps), ("expert", expert_steps))
                if not storage.exists(source_id(comp.task, level, sizes)))
-    mixture = sizes.offline_steps + sizes.n_expert(comp.task, comp.expert_level) * MAX_EPISODE_STEPS
+    mixture = offline_steps + sizes.n_expert(comp.task, comp.expert_level) * MAX_EPISODE_STEPS
     need += mixture * cache_row + sizes.expert_split_steps * (source_row + cache_row)
     return int(need * 1.1) + (1 << 20)
 
 
-def reference_scores(task: str, sizes: DatasetSizes, expert: policies.Policy,
-                     progress: bool, pool: WorkerPool | None = None) -> tuple[float, float]:
-    """(ref_min_score, ref_max_score): mean returns of the random and of the expert policy
-    (sampled actions, as it recorded the data) over ``sizes.reference_episodes`` seeded
-    episodes. Measured once per task and zoo, then read back from the sources' metadata."""
+def reference(task: str, sizes: DatasetSizes, expert: policies.Policy,
+              progress: bool, pool: WorkerPool | None = None) -> dict[str, float]:
+    """The reference entries of every dataset of ``task``: ref_min_score and ref_max_score, the mean
+    returns of the random and of the expert policy (the zoo's with sampled actions, as it recorded
+    the data) over ``sizes.reference_episodes`` seeded episodes, and where the environment reports
+    success, the two policies' success rates (``SUCCESS_RATES``). Measured once per task and zoo,
+    then read back from the sources' metadata."""
     for level in ("random", "medium", "expert"):
         sid = source_id(task, level, sizes)
         if storage.exists(sid) and source_status(task, level, sizes) is None:
-            return storage.reference_scores(storage.read_metadata(sid), sid)
-    env = gym.make(env_id(task))
-    low = random_policy_return(env, task, sizes, progress, pool)
-    high = mean_return(env, expert, base_seed(task, "reference", "expert", sizes.seed),
-                       sizes.reference_episodes, progress, desc=f"{task} ref_max_score (expert)", pool=pool)
-    return checked_scores(low, high, f"{task} reference scores",
-                          f"The expert policy of the zoo ({policies.zoo_dir()}) scores no better than uniform random "
-                          "actions: it cannot define normalised scores.")
+            return _reference_entries(storage.read_metadata(sid), sid)
+    env = _env(task)
+    low = random_policy_outcome(env, task, sizes, progress, pool)
+    high = evaluate(env, expert, base_seed(task, "reference", "expert", sizes.seed),
+                    sizes.reference_episodes, progress, desc=f"{task} ref_max_score (expert)", pool=pool)
+    scores = checked_scores(low.mean_return, high.mean_return, f"{task} reference scores",
+                            f"The expert policy of the zoo ({policies.zoo_dir()}) scores no better than uniform random "
+                            "actions: it cannot define normalised scores.")
+    entries = {"ref_min_score": scores[0], "ref_max_score": scores[1]}
+    if high.success_rate is not None:
+        entries.update(zip(SUCCESS_RATES, (low.success_rate, high.success_rate)))
+    return entries
 
 
-def _common_metadata(task: str, sizes: DatasetSizes, ref: tuple[float, float]) -> dict:
+def _reference_entries(metadata: dict, sid: str) -> dict[str, float]:
+    """The reference entries (``reference``) recorded in a dataset's metadata, the scores checked."""
+    low, high = storage.reference_scores(metadata, sid)
+    return {"ref_min_score": low, "ref_max_score": high, **{key: metadata[key] for key in SUCCESS_RATES if key in metadata}}
+
+
+def _common_metadata(task: str, sizes: DatasetSizes, ref: dict[str, float]) -> dict:
+    # A goal-conditioned task has no D4RL counterpart: its D4RL-scale scores are ours.
+    d4rl = D4RL_REF_SCORES.get(task, (ref["ref_min_score"], ref["ref_max_score"]))
     return {
         "author": {"imitate-data"},
-        "ref_min_score": ref[0], "ref_max_score": ref[1],
+        **ref,
         "num_episodes_average_score": sizes.reference_episodes,
-        "d4rl_ref_min_score": D4RL_REF_SCORES[task][0], "d4rl_ref_max_score": D4RL_REF_SCORES[task][1],
+        "d4rl_ref_min_score": d4rl[0], "d4rl_ref_max_score": d4rl[1],
     }
 
 
-def _provenance(task: str, sizes: DatasetSizes, **extra) -> dict:
+def _provenance(task: str, sizes: DatasetSizes, spaces: EnvLike, **extra) -> dict:
+    layout = storage.observation_layout(spaces.observation_space)
     return {"format": FORMAT, "package_version": package_version(), "software": software_versions(), "task": task,
-            "env_id": env_id(task), "sizes": asdict(sizes), "zoo": _zoo_hashes(task), **extra}
+            "env_id": env_id(task), "sizes": asdict(sizes), "zoo": _zoo_hashes(task),
+            **({"observation_layout": layout} if layout is not None else {}), **extra}
 
 
 def _record_source(task: str, level: str, sizes: DatasetSizes, zoo: dict[str, policies.Policy],
                    progress: bool, pool: WorkerPool | None, verb: str = "record") -> None:
-    env = gym.make(env_id(task))
-    ref = reference_scores(task, sizes, zoo["expert"], progress, pool)
+    env = _env(task)
+    ref = reference(task, sizes, zoo["expert"], progress, pool)
     policy = policies.load_policy(task, "random", env.action_space) if level == "random" else zoo[level]
     seed = base_seed(task, level, sizes.seed)
     sid = source_id(task, level, sizes)
@@ -173,17 +215,21 @@ def _record_source(task: str, level: str, sizes: DatasetSizes, zoo: dict[str, po
         episodes = collect(env, policy, seed, episodes=sizes.expert_source_trajectories(task),
                            min_steps=sizes.expert_split_steps, progress=progress, desc=f"{verb} {sid}", pool=pool)
     else:
-        episodes = collect(env, policy, seed, steps=sizes.offline_steps, progress=progress,
+        episodes = collect(env, policy, seed, steps=sizes.offline_steps_of(task), progress=progress,
                            desc=f"{verb} {sid}", pool=pool)
+    spaces = _spaces(task, env)
+    success = Outcome.of(episodes).success_rate  # of the episodes the environment ended
     metadata = {
         **_common_metadata(task, sizes, ref),
-        "algorithm_name": LEVEL_ALGORITHMS[level],
+        "algorithm_name": _algorithm(task, level),
         "description": f"{env_id(task)}, {level} level: {sum(map(len, episodes))} transitions in "
-                       f"{len(episodes)} episodes, recorded by imitate-data from its policy zoo.",
-        "imitate_data": _provenance(task, sizes, kind="source", level=level, base_seed=seed,
-                                    policy_sha256=policies.policy_hash(task, level)),
+                       f"{len(episodes)} episodes, recorded by imitate-data from its "
+                       f"{'scripted policies' if goals.is_goal_task(task) else 'policy zoo'}.",
+        "imitate_data": _provenance(task, sizes, spaces, kind="source", level=level, base_seed=seed,
+                                    policy_sha256=policies.policy_hash(task, level),
+                                    **({"success_rate": success} if success is not None else {})),
     }
-    storage.write_minari_dataset(sid, env, metadata, episodes=episodes, sources=[level] * len(episodes))
+    storage.write_minari_dataset(sid, spaces, metadata, episodes=episodes, sources=[level] * len(episodes))
 
 
 class ZooSource:
@@ -221,9 +267,9 @@ class ZooSource:
                     f"{', '.join(map(str, damaged))} is damaged or stale)")
         return f"`imitate-data build {comp.name}{sizes_argument(sizes)}` (composes the splits and their caches again)"
 
-    def listed(self, sizes: DatasetSizes, broken: list[str]) -> list[str]:
+    def listed(self, sizes: DatasetSizes, broken: list[str], suite: str = "locomotion") -> list[str]:
         lines = []
-        for name in list_datasets():
+        for name in list_datasets(suite):
             try:
                 problems = status(parse_name(name), sizes)
             except (DatasetError, ValueError) as e:
@@ -237,8 +283,14 @@ class ZooSource:
         return {"zoo": metadata["imitate_data"]["zoo"]}
 
     def make_env(self, comp: Composition, metadata: dict, **kwargs) -> gym.Env:
+        if goals.is_goal_task(comp.task):
+            return goals.make_env(comp.task, **kwargs)
         return gym.make(env_id(comp.task), **kwargs)
 
     def evaluation_note(self, comp: Composition, metadata: dict) -> str:
+        if goals.is_goal_task(comp.task):
+            return (f"Recorded by imitate-data from scripted policies in {env_id(comp.task)}, whose flat observations "
+                    "(the Dict's entries side by side, observation_layout in the metadata) make_env() gives; no D4RL "
+                    "data exist for it, so both scales normalise on the reference scores measured here.")
         return (f"Recorded by imitate-data in {env_id(comp.task)}, which make_env() gives; the papers used D4RL's "
                 "gym v2 data, so their numbers compare only approximately.")
