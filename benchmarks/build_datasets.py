@@ -5,8 +5,9 @@
 
 For each name: wall-clock build time (sources built for an earlier name are reused and their
 time is not counted again), disk use of every Minari dataset and cache it needs, reference
-scores, counts and returns. Results go to results/datasets/<name>.json (committed); the
-cards in datasets.md are rendered from those files and say "pending" where none exists.
+scores, counts and returns, and for the goal-conditioned tasks success rates. Results go to
+results/datasets/<name>.json (committed); the cards in datasets.md are rendered from those files
+and say "pending" where none exists.
 """
 from __future__ import annotations
 
@@ -18,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from imitate_data import build_dataset, load_dataset, policies
-from imitate_data.registry import COMPOSITIONS, D4RL_REF_SCORES, TASKS, DatasetSizes
+from imitate_data import build_dataset, experts, goals, list_datasets, load_dataset, policies, storage
+from imitate_data.registry import COMPOSITIONS, D4RL_REF_SCORES, GOAL_TASKS, TASKS, DatasetSizes
 from imitate_data.storage import dataset_path
 from imitate_data.zoo.ship import SHIP_MINIMUM
 from imitate_data.zoo.train import SACConfig
@@ -36,6 +37,26 @@ def disk_mb(dataset_id: str) -> float:
 def episode_returns(transitions) -> np.ndarray:
     starts = np.asarray(transitions.episode_starts)
     return np.add.reduceat(np.asarray(transitions.rewards, dtype=np.float64), starts)
+
+
+def success_rate(flags: list[bool]) -> float | None:
+    return float(np.mean(flags)) if flags else None
+
+
+def goal_measures(ds) -> dict:
+    """Success rates of a goal-conditioned composition: the reference policies', its sources' and
+    its mixture's trajectories' (those the environment ended: the cut last one has none)."""
+    attrs = storage.episode_attrs(ds.minari_ids["offline"])
+    known = [(a["source"] == "expert", bool(a["success"])) for a in attrs if "success" in a]
+    sources = ds.composition.source_ids(DatasetSizes())
+    return {
+        "ref_success_rates": [ds.metadata["ref_min_success_rate"], ds.metadata["ref_max_success_rate"]],
+        "source_success_rates": {level: storage.read_metadata(sid)["imitate_data"]["success_rate"]
+                                 for level, sid in sources.items()},
+        "success_expert_trajectories": success_rate([s for expert, s in known if expert]),
+        "success_offline_trajectories": success_rate([s for expert, s in known if not expert]),
+        "observation_layout": ds.observation_layout,
+    }
 
 
 def measure(name: str) -> dict:
@@ -61,10 +82,59 @@ def measure(name: str) -> dict:
         "return_expert_trajectories": [float(offline_returns[expert_mask].mean()), float(offline_returns[expert_mask].std())],
         "return_offline_trajectories": [float(offline_returns[~expert_mask].mean()), float(offline_returns[~expert_mask].std())],
         "ref_min_score": ds.ref_min_score, "ref_max_score": ds.ref_max_score,
-        "d4rl_ref_scores": list(D4RL_REF_SCORES[comp.task]),
+        "d4rl_ref_scores": [ds.metadata["d4rl_ref_min_score"], ds.metadata["d4rl_ref_max_score"]],
         "content_sha256": ds.metadata["content_sha256"], "zoo": ds.metadata["imitate_data"]["zoo"],
         "software": ds.metadata["imitate_data"].get("software"),  # None: built before it was recorded
+        **(goal_measures(ds) if goals.is_goal_task(comp.task) else {}),
     }
+
+
+def measured_lines(name: str, r: dict) -> list[str]:
+    """The card lines every measured composition shares: build, counts, disk, checksum."""
+    disk = ", ".join(f"{k} {v} MB" for k, v in r["disk_mb"].items())
+    return [
+        f"- Measured (`python benchmarks/build_datasets.py {name}`): build {r['build_seconds']} s"
+        + (f" ({r['build_cpu_seconds']} s of CPU)" if "build_cpu_seconds" in r else "") + "; "
+        f"{r['offline_transitions']} offline transitions in {r['offline_episodes']} episodes "
+        f"({r['expert_transitions_in_offline']} expert transitions in {r['expert_trajectories_in_offline']} trajectories), "
+        f"{r['terminals']} terminations, {r['timeouts']} truncations.",
+        f"- Disk: {disk}.", f"- content_sha256 `{r['content_sha256'][:16]}...`; "
+        + ("recorded with " + ", ".join(f"{k} {v}" for k, v in r["software"].items()) if r.get("software")
+           else "its software stack was not recorded then") + ".",
+    ]
+
+
+def goal_card(name: str) -> str:
+    comp = COMPOSITIONS[name]
+    sizes = DatasetSizes()
+    ids = comp.source_ids(sizes)
+    env = goals.make_env(comp.task)
+    layout = " | ".join(f"{key} {start}:{stop}" for key, (start, stop) in goals.layout(env).items())
+    offline = ("uniform random actions" if comp.offline_level == "random" else
+               f"the scripted expert with each action replaced by a uniform random one with probability "
+               f"{experts.MEDIUM_EPSILON[comp.task]}")
+    lines = [f"### {name}", "",
+             f"- Environment: `{GOAL_TASKS[comp.task]}` (gymnasium-robotics, default kwargs, "
+             f"{env.spec.max_episode_steps}-step limit); flat state [{layout}] in `Transitions` and `make_env()`, "
+             "the Dict in the Minari data.",
+             f"- Offline split `{comp.split_id('offline', sizes)}`: the first {sizes.n_expert(comp.task, comp.expert_level)} "
+             f"trajectories of `{ids['expert']}`, then all {sizes.offline_steps_of(comp.task):,} transitions of "
+             f"`{ids[comp.offline_level]}` ({offline}).",
+             f"- Expert split `{comp.split_id('expert', sizes)}`: the first 1000 expert transitions (also inside the mixture)."]
+    result_file = RESULTS / f"{name}.json"
+    if not result_file.exists():
+        return "\n".join(lines + ["- Full-size numbers: pending (not yet built and measured here)."])
+    r = json.loads(result_file.read_text())
+    rate = lambda x: "n/a" if x is None else f"{x:.2f}"  # noqa: E731
+    lines += measured_lines(name, r)[:1] + [
+        f"- ref_min_score {r['ref_min_score']:.2f}, ref_max_score {r['ref_max_score']:.2f} (100 seeded episodes; "
+        f"success rates {rate(r['ref_success_rates'][0])} and {rate(r['ref_success_rates'][1])}); expert trajectories' "
+        f"return {r['return_expert_trajectories'][0]:.2f} ± {r['return_expert_trajectories'][1]:.2f} (success "
+        f"{rate(r['success_expert_trajectories'])}), offline trajectories' {r['return_offline_trajectories'][0]:.2f} ± "
+        f"{r['return_offline_trajectories'][1]:.2f} (success {rate(r['success_offline_trajectories'])}, of the episodes "
+        "the environment ended).",
+    ] + measured_lines(name, r)[1:]
+    return "\n".join(lines)
 
 
 def card(name: str) -> str:
@@ -84,20 +154,12 @@ def card(name: str) -> str:
     result_file = RESULTS / f"{name}.json"
     if result_file.exists():
         r = json.loads(result_file.read_text())
-        disk = ", ".join(f"{k} {v} MB" for k, v in r["disk_mb"].items())
-        lines += [
-            f"- Measured (`python benchmarks/build_datasets.py {name}`): build {r['build_seconds']} s"
-            + (f" ({r['build_cpu_seconds']} s of CPU)" if "build_cpu_seconds" in r else "") + "; "
-            f"{r['offline_transitions']} offline transitions in {r['offline_episodes']} episodes "
-            f"({r['expert_transitions_in_offline']} expert transitions in {r['expert_trajectories_in_offline']} trajectories), "
-            f"{r['terminals']} terminations, {r['timeouts']} truncations.",
+        measured = measured_lines(name, r)
+        lines += measured[:1] + [
             f"- ref_min_score {r['ref_min_score']:.1f}, ref_max_score {r['ref_max_score']:.1f}; expert trajectories' return "
             f"{r['return_expert_trajectories'][0]:.1f} ± {r['return_expert_trajectories'][1]:.1f}, "
             f"offline trajectories' {r['return_offline_trajectories'][0]:.1f} ± {r['return_offline_trajectories'][1]:.1f}.",
-            f"- Disk: {disk}.", f"- content_sha256 `{r['content_sha256'][:16]}...`; "
-            + ("recorded with " + ", ".join(f"{k} {v}" for k, v in r["software"].items()) if r.get("software")
-               else "its software stack was not recorded then") + ".",
-        ]
+        ] + measured[1:]
     else:
         zoo = policies.zoo_manifest().get(comp.task, {})
         missing = [lvl for lvl in ("expert", "medium" if offline_level == "medium" else None) if lvl and lvl not in zoo]
@@ -183,15 +245,95 @@ its own composition.
 """
 
 
+GOAL_HEADER = """## Goal-conditioned datasets: PointMaze and Fetch
+
+Fifteen more compositions of the same three forms, recorded here from scripted policies
+(`imitate_data/experts.py`: code, no weights, no download), with gymnasium-robotics'
+`PointMaze_UMaze-v3`, `PointMaze_Medium-v3`, `PointMaze_Large-v3`, `FetchReach-v4` and `FetchPush-v4`
+at their defaults (mazes: a continuing task whose goal stays put, reward 1 on each step within 0.45
+of the goal, time limits 300 / 600 / 800 steps, never terminated; Fetch: reward -1 on each step
+farther than 5 cm from the goal, 50 steps). `list_datasets("goal-conditioned")` names them (the
+default `list_datasets()` stays the 12 above).
+
+- Levels. random: uniform actions. expert: PointMaze, breadth-first search over the maze's cells
+  and a PD controller to the centre of the next cell of the path (D4RL maze2d's gains, 10 and 1),
+  to the goal in its own cell; FetchReach, the gripper driven to the goal; FetchPush, the gripper
+  behind the block, down, and pushing it to the goal. medium: the expert with each action replaced
+  by a uniform random one with probability epsilon (below), set per task to about a third of the
+  way from random to expert, as D4RL's medium policies score about a third of their expert.
+  The experts act deterministically.
+- Sizes. Each random and medium source holds 500,000 transitions (PointMaze) or 100,000 (Fetch),
+  so that a build of one task takes a few minutes of one core (`PROTOCOL_OFFLINE_STEPS`); the
+  expert source holds 200 trajectories. Mixtures as above: the first 200 expert trajectories (30
+  for `random+few-expert`), then all of the random or medium source; expert split = the first 1000
+  expert transitions.
+- Observations. The Minari data keep the Dict (`observation`, `achieved_goal`, `desired_goal`) as
+  the environment gives it; `Transitions` and `make_env()` hold its flat state, the entries side by
+  side in the Dict's key order, as Gymnasium's `FlattenObservation` gives it
+  (`ImitationDataset.observation_layout`, `observation_layout` in the provenance).
+- Success, beside return and score: each episode that the environment ended carries `success` (its
+  last step's flag) among its Minari episode metadata; each source records its `success_rate`;
+  every dataset records `ref_min_success_rate` and `ref_max_success_rate` (the random and expert
+  policies over the 100 reference episodes); `NormalizedScore` adds `episode_success`.
+- Reference scores are measured at build time as for locomotion. No D4RL data exist for these
+  environments, so `d4rl_ref_min_score` / `d4rl_ref_max_score` repeat ours.
+- Fetch with mujoco 4: gymnasium-robotics 1.4 fails an assertion on every joint while it makes a
+  Fetch environment; `make_env()` (and every environment this package makes) mends it
+  (`envs._mend_robotics`). Minari's own `recover_environment()` in a process that has not made one
+  through this package meets the failure.
+
+Measured by `python benchmarks/build_datasets.py TASK-random+expert TASK-medium+expert
+TASK-random+few-expert` (in that order, so the first builds the random and expert sources and the
+reference scores, the second the medium source); on this machine's AMD EPYC (2 cores, both busy
+with other jobs, the build at nice 10):
+
+{table}
+
+"""
+
+
+def goal_table() -> str:
+    rows = ["| task | epsilon (medium) | random: return, success | medium: return (normalised), success | expert: "
+            "return, success (100 episodes) | expert source: success (200 trajectories) | build of the task: wall / CPU |",
+            "|---|---|---|---|---|---|---|"]
+    for task in GOAL_TASKS:
+        names = [n for n in list_datasets("goal-conditioned") if COMPOSITIONS[n].task == task]
+        results = {n: json.loads((RESULTS / f"{n}.json").read_text()) for n in names if (RESULTS / f"{n}.json").exists()}
+        if len(results) < len(names):
+            rows.append(f"| {task} | {experts.MEDIUM_EPSILON[task]} | pending | | | | |")
+            continue
+        r = results[f"{task}-random+expert"]
+        medium = results[f"{task}-medium+expert"]
+        low, high = r["ref_min_score"], r["ref_max_score"]
+        medium_return = medium["return_offline_trajectories"][0]
+        wall = sum(x["build_seconds"] for x in results.values())
+        cpu = sum(x["build_cpu_seconds"] for x in results.values())
+        rows.append(f"| {task} | {experts.MEDIUM_EPSILON[task]} | {low:.2f}, {r['ref_success_rates'][0]:.2f} | "
+                    f"{medium_return:.2f} ({100 * (medium_return - low) / (high - low):.0f}), "
+                    f"{medium['source_success_rates']['medium']:.2f} | {high:.2f}, {r['ref_success_rates'][1]:.2f} | "
+                    f"{r['source_success_rates']['expert']:.2f} | {wall:.0f} s / {cpu:.0f} s |")
+    return "\n".join(rows) + (
+        "\n\nThe medium's return is the mean over its source's episodes (the last one cut by the budget), its "
+        "success rate over those the environment ended; normalised on the task's reference scores.")
+
+
+def total_disk(names: list[str], budget: str) -> str:
+    results = [json.loads((RESULTS / f"{n}.json").read_text()) for n in names if (RESULTS / f"{n}.json").exists()]
+    if not results:
+        return ""
+    by_id = {}
+    for r in results:
+        by_id.update({r["minari_ids"][k]: v for k, v in r["disk_mb"].items()})
+    return (f"\nDisk use of everything measured so far: {sum(by_id.values()):.0f} MB for "
+            f"{len(by_id)} Minari datasets with their caches ({budget}).\n")
+
+
 def render() -> None:
-    text = HEADER.format(zoo=zoo_table()) + "## Cards\n\n" + "\n\n".join(card(n) for n in COMPOSITIONS) + "\n"
-    total = [json.loads(p.read_text()) for p in RESULTS.glob("*.json")]
-    if total:
-        by_id = {}
-        for r in total:
-            by_id.update({r["minari_ids"][k]: v for k, v in r["disk_mb"].items()})
-        text += (f"\nDisk use of everything measured so far: {sum(by_id.values()):.0f} MB for "
-                 f"{len(by_id)} Minari datasets with their caches (budget: 10 GB for all 12).\n")
+    locomotion, goal = list_datasets(), list_datasets("goal-conditioned")
+    text = HEADER.format(zoo=zoo_table()) + "## Cards\n\n" + "\n\n".join(card(n) for n in locomotion) + "\n"
+    text += total_disk(locomotion, "budget: 10 GB for all 12")
+    text += "\n" + GOAL_HEADER.format(table=goal_table()) + "\n\n".join(goal_card(n) for n in goal) + "\n"
+    text += total_disk(goal, "the fifteen goal-conditioned compositions")
     (ROOT / "datasets.md").write_text(text)
 
 
