@@ -47,7 +47,7 @@ def goal_measures(ds) -> dict:
     """Success rates of a goal-conditioned composition: the reference policies', its sources' and
     its mixture's trajectories' (those the environment ended: the cut last one has none)."""
     attrs = storage.episode_attrs(ds.minari_ids["offline"])
-    known = [(a["source"] == "expert", bool(a["success"])) for a in attrs if "success" in a]
+    known = [(a["source"] == "expert", flag) for a in attrs if (flag := storage.recorded_success(a)) is not None]
     sources = ds.composition.source_ids(DatasetSizes())
     return {
         "ref_success_rates": [ds.metadata["ref_min_success_rate"], ds.metadata["ref_max_success_rate"]],
@@ -284,8 +284,9 @@ default `list_datasets()` stays the 12 above).
 
 Measured by `python benchmarks/build_datasets.py TASK-random+expert TASK-medium+expert
 TASK-random+few-expert` (in that order, so the first builds the random and expert sources and the
-reference scores, the second the medium source); on this machine's AMD EPYC (2 cores, both busy
-with other jobs, the build at nice 10):
+reference scores, the second the medium source), one process, at nice 10, on this machine's AMD
+EPYC (2 cores, both busy with other jobs: a load average of about 8 while Fetch was built, hence its
+wall times far above its CPU times, the figure to plan with):
 
 {table}
 

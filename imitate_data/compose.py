@@ -105,10 +105,10 @@ def _expert_split_episodes(expert_id: str, steps: int) -> list[Episode]:
             truncations = data["truncations"][:take].copy()
             if take < len(data["rewards"]):
                 truncations[-1] = True  # cut here by the split's size
-            success = group.attrs.get("success") if take == len(data["rewards"]) else None  # a cut one has none
+            whole = take == len(data["rewards"])  # a cut episode has no outcome
             out.append(Episode(data["observations"][: take + 1], data["actions"][:take], data["rewards"][:take],
                                data["terminations"][:take], truncations, int(group.attrs["seed"]),
-                               None if success is None else bool(success)))
+                               storage.recorded_success(group.attrs) if whole else None))
             total += take
             if total == steps:
                 return out

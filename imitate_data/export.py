@@ -86,7 +86,8 @@ def export_minari(dataset: ImitationDataset, prefix: str | None = None, root: Pa
         with storage.episode_groups(sid) as groups:  # follows the external links into the sources
             for i in range(len(groups)):
                 episode = groups[i]
-                episodes.append(Episode(**storage.read_episode(episode), seed=int(episode.attrs["seed"])))
+                episodes.append(Episode(**storage.read_episode(episode), seed=int(episode.attrs["seed"]),
+                                        success=storage.recorded_success(episode.attrs)))
                 sources.append(str(episode.attrs["source"]))
         storage.write_minari_dataset(ids[split], spaces, metadata, episodes=episodes, sources=sources, root=root)
     return [ids[split] for split in dataset.minari_ids]

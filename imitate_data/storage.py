@@ -335,6 +335,12 @@ def reference_scores(metadata: dict, where: str, keys: tuple[str, str] = ("ref_m
     return values[0], values[1]
 
 
+def recorded_success(attrs) -> bool | None:
+    """An episode's ``success`` attribute (``Episode.success``) as written; None where it has none."""
+    success = attrs.get("success")
+    return None if success is None else bool(success)
+
+
 def episode_attrs(dataset_id: str, root: Path | None = None) -> list[dict]:
     """Per-episode attributes (source, sha256, total_steps, seed) without reading the data."""
     with open_hdf5(dataset_id, root) as f:

@@ -100,6 +100,20 @@ def test_minari_reads_every_split_and_source(goal_datasets):
         assert splits["offline"].total_steps == len(ds.offline) and splits["expert"].total_steps == len(ds.expert) == 100
 
 
+def test_a_standalone_export_keeps_the_dict_and_the_outcomes(goal_datasets):
+    from imitate_data.export import export_minari
+
+    ds = goal_datasets["fetch-push-random+expert"]
+    ids = export_minari(ds, "mine/push")
+    for split, sid in zip(ds.minari_ids, ids):
+        data = minari.load_dataset(sid)
+        assert isinstance(data.observation_space, gym.spaces.Dict)
+        outcomes = [[(a["sha256"], storage.recorded_success(a)) for a in storage.episode_attrs(i)]
+                    for i in (sid, ds.minari_ids[split])]
+        assert outcomes[0] == outcomes[1] and any(s is not None for _, s in outcomes[0])
+        np.testing.assert_array_equal(storage.flatten(sid)["observations"], getattr(ds, split).observations)
+
+
 def test_verify_passes(goal_datasets):
     for name in goal_datasets:
         assert verify(name, TINY, progress=False) == [], name
