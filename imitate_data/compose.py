@@ -105,8 +105,10 @@ def _expert_split_episodes(expert_id: str, steps: int) -> list[Episode]:
             truncations = data["truncations"][:take].copy()
             if take < len(data["rewards"]):
                 truncations[-1] = True  # cut here by the split's size
+            whole = take == len(data["rewards"])  # a cut episode has no outcome
             out.append(Episode(data["observations"][: take + 1], data["actions"][:take], data["rewards"][:take],
-                               data["terminations"][:take], truncations, int(group.attrs["seed"])))
+                               data["terminations"][:take], truncations, int(group.attrs["seed"]),
+                               storage.recorded_success(group.attrs) if whole else None))
             total += take
             if total == steps:
                 return out
