@@ -80,23 +80,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.algorithm} on {dataset.name}, seed {args.seed}, {last['step']} steps: normalized score "
               f"{last['normalized_score']:.1f} (D4RL scale {last['d4rl_normalized_score']:.1f}); log in {out}")
         if dataset.sizes.is_canonical:
-            print_comparison(dataset.name, last, args.eval_episodes)
+            print_comparison(dataset.name, last, args.eval_episodes, options_of(args.options))
     return 0
 
 
-def print_comparison(dataset: str, last: dict, episodes: int) -> None:
+def print_comparison(dataset: str, last: dict, episodes: int, options: dict) -> None:
     """This run's score beside Table 1's cell (the committed results of a clone, else the paper's),
     and how this run differs from the table's protocol."""
     lines = cell_comparison(TABLE1_RESULTS, dataset)
     if not lines:
         return
-    print(f"\nTable 1, {dataset}, final scores at {PROTOCOL_STEPS} steps over 3 seeds, normalized (ours; D4RL's "
-          f"scale in brackets): mean ± std")
+    print(f"\nTable 1, {dataset}, final scores at {PROTOCOL_STEPS} steps, mean ± std over n seeds, normalized (ours; D4RL's "
+          f"scale in brackets):")
     for line in lines:
         print(f"  {line}")
     print(f"This run: {last['normalized_score']:.1f} (D4RL {last['d4rl_normalized_score']:.1f}) at step {last['step']}, "
           f"its last periodic evaluation over {episodes} episodes; Table 1's runs: {PROTOCOL_STEPS} steps, then 50 "
-          f"seeded episodes (imitate-sweep, docs/reproduce-table1.md).")
+          f"seeded episodes (imitate-sweep, docs/reproduce-table1.md)"
+          + (f"; this run's --set {', '.join(f'{k}={v}' for k, v in options.items())} differs from their settings."
+             if options else "."))
 
 
 if __name__ == "__main__":
