@@ -6,23 +6,30 @@ holds, besides the run's state, ``sha256``: a digest of everything else in it (e
 dtype, shape and bytes, every number and string, in a fixed order), and ``dataset``: the name,
 source, sizes and content checksums of the data it was trained on. Loading checks, in order:
 the zip container's CRCs, that torch can read it, the digest, then that the dataset matches
-(``train`` also checks the run's options). Checkpoints written before these fields existed
-still load (their zip CRCs are checked) with a warning.
+(``train`` also checks the run's options). A checkpoint without these fields (written before
+they existed, or with them removed) cannot be checked, and is refused.
 """
 from __future__ import annotations
 
 import hashlib
 import shutil
-import warnings
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 
 import torch
 
-from imitate_data import check_folder
+from imitate_data import TensorFileError, check_folder, file_lock, load_tensors
 
 FORMAT = 2
+# What a checkpoint must hold to be checked and resumed: the run's identity (what ``train``
+# compares with its arguments), its state, and the integrity fields of ``with_integrity``.
+IDENTITY = ("name", "config", "seed", "precision", "compile", "step")
+STATE = ("algorithm", "generator", "torch_rng", "history")
+INTEGRITY = ("format", "dataset", "sha256")
+LOCK = ".lock"  # in the run folder: held by the process that trains into it
 # Left by a killed write: files.atomic_file's ".<name>.<random>.tmp", and the "log.csv.tmp" and
 # "curve.tmp.png" of the versions before it (a run folder may hold what an older version left).
 STALE_PATTERNS = (".*.tmp", "*.csv.tmp", "*.tmp.png")
@@ -97,26 +104,30 @@ def load(path: Path, device: str = "cpu") -> dict:
     if bad is not None:
         raise _damaged(path, f"the CRC of its record {bad!r} is wrong: its bytes changed after it was written")
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # noqa: BLE001 - torch raises many kinds for damaged pickles
-        raise _damaged(path, f"{type(e).__name__}: {e}") from None
+        state = load_tensors(path, map_location=device)
+    except TensorFileError as e:
+        raise _damaged(path, str(e)) from None
     if not isinstance(state, dict) or "algorithm" not in state:
         raise _damaged(path, "it does not hold a training state")
-    if "sha256" not in state:
-        warnings.warn(f"{path} was written before checkpoints carried a hash and their dataset: resuming it "
-                      "without checking either.", stacklevel=3)
-        return state
+    missing = [key for key in (*IDENTITY, *STATE, *INTEGRITY) if key not in state]
+    if missing:  # nothing says what it was trained on, or that its bytes are the ones saved
+        raise CheckpointError(f"{path} lacks {', '.join(missing)}: without its run's identity, dataset and sha256 "
+                              "it cannot be checked, so it is not resumed (written by a version before checkpoints "
+                              "carried them, or edited). Start the run again with --overwrite "
+                              "(train(..., overwrite=True)).")
     if state["sha256"] != state_digest(state):
         raise _damaged(path, "its contents do not match the sha256 it was saved with")
     return state
 
 
 def check_dataset(path: Path, state: dict, dataset) -> None:
-    """Refuse to resume ``state`` on data other than it was trained on."""
-    if "dataset" not in state:
-        return
+    """Refuse to resume ``state`` (``load``'s: it has a ``dataset``) on data other than it was trained on."""
     recorded, current = state["dataset"], dataset_identity(dataset)
-    differs = [key for key in recorded if recorded[key] != current.get(key)]
+    if not isinstance(recorded, dict) or set(recorded) != set(current):
+        raise CheckpointError(f"{path} records its dataset as {recorded!r}, not by {', '.join(current)}: it cannot "
+                              "be checked against this run's data, so it is not resumed. Start the run again with "
+                              "--overwrite (train(..., overwrite=True)).")
+    differs = [key for key in recorded if recorded[key] != current[key]]
     if differs:
         def show(d):
             return ", ".join(f"{k}={d.get(k)}" for k in differs)
@@ -126,10 +137,23 @@ def check_dataset(path: Path, state: dict, dataset) -> None:
                               "--sizes it was trained on, or start a new run in another --out (or --overwrite).")
 
 
-def prepare_out(out: Path, resume: bool, overwrite: bool) -> None:
-    """Make ``out`` ready for a run: a writable folder, without the temporary files of a killed
-    write, and never holding an earlier run unless ``resume`` or ``overwrite`` says so."""
+@contextmanager
+def holding(out: Path) -> Iterator[None]:
+    """``out``, a writable run folder, held by this process for the ``with`` block: a second run
+    into it (another ``imitate-train``, a sweep task of the same run) is refused while it lasts,
+    and a lock left by a killed run is taken over (``imitate_data.file_lock``)."""
     check_folder(out, "the run folder (--out)")
+    with file_lock(out / LOCK, busy="another run trains into it. Wait for it to end (or stop it), or pass "
+                                    "another --out."):
+        yield
+
+
+def prepare_out(out: Path, resume: bool, overwrite: bool) -> None:
+    """Make ``out`` (``holding``'s) ready for a run: without the temporary files of a killed
+    write, and never holding an earlier run unless ``resume`` or ``overwrite`` says so (not both)."""
+    if resume and overwrite:
+        raise CheckpointError("resume and overwrite contradict each other: pass --resume (resume=True) to continue "
+                              f"the run in {out}, or --overwrite (overwrite=True) to replace it.")
     for pattern in STALE_PATTERNS:
         for stale in out.glob(pattern):
             if stale.is_file():

@@ -10,16 +10,20 @@ import torch
 
 from agents import ALGORITHMS, train
 from agents.loop import PRECISIONS, resolve_precision
-from imitate_data import DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset
+from imitate_data import (DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset, machine_cores,
+                          parse_arguments)
 
 
 def options_of(items: list[str]) -> dict:
-    """``--set KEY=VALUE`` items -> options (Python literals, else plain strings)."""
+    """``--set KEY=VALUE`` items -> options (Python literals, else plain strings); a key given
+    twice is an error (which value was meant cannot be known)."""
     options = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"--set {item!r}: use KEY=VALUE")
+        if key in options:
+            raise ValueError(f"--set: {key} is given twice ({options[key]!r} and {value!r}); give each option once.")
         try:
             options[key] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
@@ -51,9 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes", default=None, help="a non-canonical dataset variant (see imitate-data)")
     parser.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
                         help="algorithm option, e.g. --set beta=0.5 --set divergence=reverse_kl")
-    args = parser.parse_args(argv)
-    if not 1 <= args.threads <= 1024:
-        parser.error(f"--threads must be in [1, 1024], got {args.threads}")
+    args = parse_arguments(parser, argv)
+    if not 1 <= args.threads <= machine_cores():  # more threads than cores only take turns on them
+        parser.error(f"--threads must be in [1, {machine_cores()}] (the cores this process may use), got {args.threads}")
     torch.set_num_threads(args.threads)
     if args.precision == "auto":
         args.precision = resolve_precision("auto")

@@ -13,8 +13,9 @@ import contextlib
 import csv
 import dataclasses
 import difflib
+import re
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -26,10 +27,10 @@ from agents.algorithm import Algorithm
 from agents.bf16 import emulated_bf16_gemms
 from agents.compile import compile_losses
 from agents.data import TrainingData, prepare
-from agents.options import check_options, check_run_arguments
+from agents.options import check_options, check_run_arguments, sizing_options
 from agents.registry import ALGORITHMS
 from imitate_data import (Composition, DatasetSizes, ImitationDataset, atomic_file, atomic_torch_save,
-                          episode_returns, list_datasets, parse_dataset_name)
+                          available_memory, episode_returns, format_bytes, list_datasets, parse_dataset_name)
 
 EVAL_SEED_BASE = 10_000
 
@@ -148,6 +149,40 @@ def evaluate(algorithm: Algorithm, data: TrainingData, dataset: ImitationDataset
         return episode_returns(env, policy_action(algorithm), episodes, seed_base)
 
 
+class OutOfMemory(ValueError):
+    """An algorithm asked for more memory than its device has, at options their ranges allow: the
+    error names the options that size it and the memory asked."""
+
+
+# How torch's allocators say how much they could not have: the CPU's in bytes, CUDA's and MPS's in units.
+_ASKED = re.compile(r"tried to allocate ([\d.]+) ?(bytes|B|KiB|MiB|GiB|TiB|PiB)\b", re.IGNORECASE)
+_UNITS = {"bytes": 1, "b": 1, "kib": 1 << 10, "mib": 1 << 20, "gib": 1 << 30, "tib": 1 << 40, "pib": 1 << 50}
+
+
+@contextlib.contextmanager
+def memory_named(name: str, config: object, device: str, what: str) -> Iterator[None]:
+    """Turn an allocation that failed inside the block (``what`` it was doing) into an
+    ``OutOfMemory`` naming the options that size it (``options.sizing_options``) and the memory
+    asked; any other error passes as it is."""
+    try:
+        yield
+    except RuntimeError as e:  # torch.OutOfMemoryError (CUDA) is one; the CPU allocator raises a plain one
+        text = str(e)
+        if not (isinstance(e, torch.OutOfMemoryError) or "can't allocate memory" in text or "out of memory" in text):
+            raise
+        found = _ASKED.search(text)
+        asked = f"{format_bytes(float(found[1]) * _UNITS[found[2].lower()])} at once" if found else "more memory"
+        if device.split(":")[0] == "cuda":
+            has = f"{format_bytes(torch.cuda.mem_get_info(torch.device(device))[1])} on {device}"
+        else:
+            free = available_memory()
+            has = f"{format_bytes(free)} available here" if free is not None else "the memory here"
+        options = ", ".join(f"{k}={v}" for k, v in sizing_options(config).items())
+        raise OutOfMemory(f"{name}: {what} asked for {asked}, more than fits ({has}). The options that size it: "
+                          f"{options}; lower them (e.g. --set batch_size=...), or train where there is more "
+                          "memory.") from None
+
+
 @dataclasses.dataclass
 class Learner:
     """Algorithm ``name`` on ``dataset`` as ``train`` builds and steps it: the config (the task's
@@ -177,8 +212,10 @@ class Learner:
         config = resolved_config(algorithm_cls, dataset.composition, options)
         torch.manual_seed(seed)
         data = prepare(dataset, getattr(config, "standardize", False), getattr(config, "absorbing", False), device)
-        return cls(name, dataset, config, data, algorithm_cls(data.obs_dim, data.act_dim, config, steps),
-                   torch.Generator(device=device).manual_seed(seed), seed, steps, device, precision)
+        with memory_named(name, config, device, "building its networks"):
+            algorithm = algorithm_cls(data.obs_dim, data.act_dim, config, steps)
+        return cls(name, dataset, config, data, algorithm, torch.Generator(device=device).manual_seed(seed), seed,
+                   steps, device, precision)
 
     def twin(self, **changes) -> Learner:
         """Another learner on the same prepared data, its networks and generator drawn again from
@@ -196,10 +233,11 @@ class Learner:
     def update(self, count: int = 1, **update_options) -> dict[str, torch.Tensor]:
         """``count`` updates on fresh batches; the last one's logs."""
         logs: dict[str, torch.Tensor] = {}
-        for _ in range(count):
-            batch = self.data.sample(self.algorithm.batch_sizes, self.generator, self.algorithm.batch_keys)
-            with self.autocast:
-                logs = self.algorithm.update(batch, **update_options)
+        with memory_named(self.name, self.config, self.device, "an update"):
+            for _ in range(count):
+                batch = self.data.sample(self.algorithm.batch_sizes, self.generator, self.algorithm.batch_keys)
+                with self.autocast:
+                    logs = self.algorithm.update(batch, **update_options)
         return logs
 
     def evaluate(self, episodes: int, seed_base: int = EVAL_SEED_BASE) -> np.ndarray:
@@ -315,62 +353,65 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
         raise ValueError("log='tensorboard' writes into the run folder: pass out_dir (imitate-train --out).")
     if log == "tensorboard":
         TensorBoardLog.writer_class()  # a missing library fails before anything is written
-    learner = Learner.build(name, dataset, steps=steps, seed=seed, device=device, precision=precision, **options)
-    algorithm, cfg = learner.algorithm, learner.config
-    history: list[dict] = []
-    step = 0
     out = Path(out_dir) if out_dir is not None else None
-    checkpoint = out / "checkpoint.pt" if out else None
-    if out is not None:
-        checkpoints.prepare_out(out, resume, overwrite)
-    if resume:
-        if checkpoint is None:
-            raise FileNotFoundError(f"resume=True but there is no checkpoint at {checkpoint}")
-        state = checkpoints.load(checkpoint, device)
-        checkpoints.check_dataset(checkpoint, state, dataset)
-        if (state["name"], state["config"], state["seed"], state["precision"], state.get("compile", False)) != (
-                name, dataclasses.asdict(cfg), seed, precision, compile):
-            raise ValueError(f"{checkpoint} is from another run ({state['name']}, seed {state['seed']}, "
-                             f"{state['precision']}, compile={state.get('compile', False)}, {state['config']}); "
-                             f"not resuming it with these options.")
-        algorithm.load_state_dict(state["algorithm"])
-        learner.generator.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
-        step, history = state["step"], state["history"]
-    if compile:
-        learner.compile()
-    board = None
-    if log == "tensorboard":
-        if not resume:  # events of a run killed before its first evaluation (prepare_out kept nothing else)
-            shutil.rmtree(out / TensorBoardLog.FOLDER, ignore_errors=True)
-        board = TensorBoardLog(out, algorithm.diagnostics, step if resume else None)
+    # Held from before anything is read or written there to the last checkpoint: a second run
+    # into the folder is refused at once, not mixed with this one.
+    with checkpoints.holding(out) if out is not None else contextlib.nullcontext():
+        learner = Learner.build(name, dataset, steps=steps, seed=seed, device=device, precision=precision, **options)
+        algorithm, cfg = learner.algorithm, learner.config
+        history: list[dict] = []
+        step = 0
+        checkpoint = out / "checkpoint.pt" if out else None
+        if out is not None:
+            checkpoints.prepare_out(out, resume, overwrite)
+        if resume:
+            if checkpoint is None:
+                raise FileNotFoundError(f"resume=True but there is no checkpoint at {checkpoint}")
+            state = checkpoints.load(checkpoint, device)
+            checkpoints.check_dataset(checkpoint, state, dataset)
+            if (state["name"], state["config"], state["seed"], state["precision"], state["compile"]) != (
+                    name, dataclasses.asdict(cfg), seed, precision, compile):
+                raise ValueError(f"{checkpoint} is from another run ({state['name']}, seed {state['seed']}, "
+                                 f"{state['precision']}, compile={state['compile']}, {state['config']}); "
+                                 f"not resuming it with these options.")
+            algorithm.load_state_dict(state["algorithm"])
+            learner.generator.set_state(state["generator"])
+            torch.set_rng_state(state["torch_rng"])
+            step, history = state["step"], state["history"]
+        if compile:
+            learner.compile()
+        board = None
+        if log == "tensorboard":
+            if not resume:  # events of a run killed before its first evaluation (prepare_out kept nothing else)
+                shutil.rmtree(out / TensorBoardLog.FOLDER, ignore_errors=True)
+            board = TensorBoardLog(out, algorithm.diagnostics, step if resume else None)
 
-    logs: dict[str, torch.Tensor] = {}
-    bar = tqdm(total=steps, initial=step, desc=f"{name} on {dataset.name}", disable=not progress,
-               dynamic_ncols=True)
-    while step < steps:
-        logs = learner.update()
-        step += 1
-        bar.update(1)
-        if step % eval_every == 0 or step == steps:
-            returns = learner.evaluate(eval_episodes)
-            row = {"step": step, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                   "normalized_score": float(dataset.normalize_score(returns.mean())),
-                   "d4rl_normalized_score": float(dataset.d4rl_normalize_score(returns.mean())),
-                   **{k: float(v) for k, v in logs.items()}}
-            history.append(row)
-            bar.set_postfix(score=f"{row['normalized_score']:.1f}")
-            if board is not None:
-                board.write(row)
-            if out is not None:
-                _write_log(history, out / "log.csv")
-                _plot(history, out / "curve.png", f"{name} on {dataset.name} (seed {seed})", algorithm.diagnostics)
-                atomic_torch_save(checkpoints.with_integrity(
-                    {"name": name, "config": dataclasses.asdict(cfg), "seed": seed,
-                     "precision": precision, "compile": compile, "step": step,
-                     "algorithm": algorithm.state_dict(), "generator": learner.generator.get_state(),
-                     "torch_rng": torch.get_rng_state(), "history": history}, dataset), checkpoint)
-    bar.close()
-    if board is not None:
-        board.close()
-    return history
+        logs: dict[str, torch.Tensor] = {}
+        bar = tqdm(total=steps, initial=step, desc=f"{name} on {dataset.name}", disable=not progress,
+                   dynamic_ncols=True)
+        while step < steps:
+            logs = learner.update()
+            step += 1
+            bar.update(1)
+            if step % eval_every == 0 or step == steps:
+                returns = learner.evaluate(eval_episodes)
+                row = {"step": step, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
+                       "normalized_score": float(dataset.normalize_score(returns.mean())),
+                       "d4rl_normalized_score": float(dataset.d4rl_normalize_score(returns.mean())),
+                       **{k: float(v) for k, v in logs.items()}}
+                history.append(row)
+                bar.set_postfix(score=f"{row['normalized_score']:.1f}")
+                if board is not None:
+                    board.write(row)
+                if out is not None:
+                    _write_log(history, out / "log.csv")
+                    _plot(history, out / "curve.png", f"{name} on {dataset.name} (seed {seed})", algorithm.diagnostics)
+                    atomic_torch_save(checkpoints.with_integrity(
+                        {"name": name, "config": dataclasses.asdict(cfg), "seed": seed,
+                         "precision": precision, "compile": compile, "step": step,
+                         "algorithm": algorithm.state_dict(), "generator": learner.generator.get_state(),
+                         "torch_rng": torch.get_rng_state(), "history": history}, dataset), checkpoint)
+        bar.close()
+        if board is not None:
+            board.close()
+        return history

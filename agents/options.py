@@ -129,6 +129,14 @@ def check_options(config_cls: type, options: dict, owner: str) -> dict:
     return checked
 
 
+def sizing_options(config: object) -> dict[str, object]:
+    """The options of ``config`` that size an update's memory: its batch sizes and layer widths
+    (the fields declared with the ``BATCH`` and ``WIDTH`` ranges), for the error of an update
+    that asked for more memory than there is."""
+    sizing = (Check(**BATCH), Check(**WIDTH))
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.metadata.get("check") in sizing}
+
+
 def check_run_arguments(*, steps, seed, eval_every, eval_episodes) -> None:
     """The loop's own arguments: integers within what a run can hold."""
     bounds = {"steps": (0, 1_000_000_000), "seed": (0, 2**63 - 1), "eval_every": (1, 1_000_000_000),

@@ -9,8 +9,11 @@ folder (``runs/sweep/<algorithm>/<dataset>/seed<k>-<steps>[-<precision>]/``: che
 curve), resuming from its checkpoint if there is one, then evaluates the final policy over
 ``final_episodes`` seeded episodes and returns the result. The driver writes that result to
 ``results/runs/<algorithm>/<dataset>/seed<k>-<steps>[-<precision>].json`` (small, meant to be
-committed); a run whose JSON exists is skipped. A task whose worker dies (killed, node lost) is
-retried by Ray and resumes from the checkpoint, so its result is the one of an uninterrupted run.
+committed); a run whose result reads back as its own (``agents.table.read_result``: the schema,
+finite scores, the run its path names) is skipped, and one that does not is moved aside
+(``<name>.damaged``), never overwritten, and run again. A task holds its run folder's lock while it
+trains (``agents.checkpoint.holding``). A task whose worker dies (killed, node lost) is retried by
+Ray and resumes from the checkpoint, so its result is the one of an uninterrupted run.
 
 Ray is an optional extra (``pip install -e ".[sweep]"``): only ``run`` needs it.
 """
@@ -21,6 +24,7 @@ import dataclasses
 import datetime
 import difflib
 import json
+import math
 import os
 import re
 import socket
@@ -39,9 +43,9 @@ from agents.cli import options_of
 from agents import checkpoint as checkpoints
 from agents.loop import Learner, expert_split_twins, make_config, native_bf16, resolved_config, train
 from agents.registry import ALGORITHMS
-from agents.table import twin_cells, write_table
+from agents.table import ResultError, check_result, key_of, read_result, stem_of, twin_cells, write_table
 from imitate_data import (DatasetError, DatasetSizes, atomic_write_text, list_datasets, load_dataset,
-                          parse_dataset_name)
+                          parse_arguments, parse_dataset_name)
 
 RUNS_ROOT = Path("runs") / "sweep"  # checkpoints and logs: not committed (runs/ is gitignored)
 RESULTS_ROOT = Path("results") / "runs"  # one JSON per finished run: committed
@@ -81,16 +85,12 @@ class Run:
 
     @property
     def dataset_key(self) -> str:
-        """The dataset's folder name: a non-canonical size (a test or benchmark variant) gets its
-        namespace appended, so that it can never pass for the protocol's dataset in a table."""
-        return self.dataset if self.sizes.is_canonical else f"{self.dataset}@{self.sizes.namespace}"
+        """The dataset's folder name (``agents.table.key_of``)."""
+        return key_of(self.dataset, self.sizes)
 
     @property
     def stem(self) -> str:
-        # fp32 is the default and keeps the short name; other settings name themselves, so that
-        # fp32, bf16 and compiled runs never overwrite each other's checkpoints or results.
-        return (f"seed{self.seed}-{self.steps}" + ("" if self.precision == "fp32" else f"-{self.precision}")
-                + ("-compiled" if self.compile else ""))
+        return stem_of(self.seed, self.steps, self.precision, self.compile)
 
     @property
     def run_dir(self) -> Path:
@@ -125,19 +125,63 @@ def write_json(obj: object, path: Path) -> None:
     atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
 
 
-def _read_json(path: Path):
+def _read_json(path: Path) -> dict | None:
+    """The JSON object in ``path``, or None where there is none to read (a run folder's own files,
+    which the run writes again)."""
     try:
-        return json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError):
+        found = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
         return None
+    return found if isinstance(found, dict) else None
+
+
+def finished_result(path: Path) -> dict | None:
+    """The result in ``path`` if it reads back as the run's (``read_result``); None if it is
+    missing or cannot be used (``damage`` says why)."""
+    try:
+        return read_result(path)
+    except (FileNotFoundError, ResultError):
+        return None
+
+
+def damage(path: Path) -> str | None:
+    """Why the result file ``path`` cannot be used, or None where it can or is not there."""
+    try:
+        read_result(path)
+    except FileNotFoundError:
+        return None
+    except ResultError as e:
+        return str(e)
+    return None
+
+
+def set_aside(path: Path) -> Path:
+    """Move the damaged result ``path`` out of the run's way, to ``<name>.damaged`` (``-2``, ``-3``...
+    where taken): it may be all that is left of the run, so it is never overwritten."""
+    for k in range(1, 1000):
+        aside = path.with_name(f"{path.name}.damaged" + (f"-{k}" if k > 1 else ""))
+        try:
+            os.link(path, aside)  # fails where the name is taken: nothing is replaced
+        except FileExistsError:
+            continue
+        path.unlink()
+        return aside
+    raise FileExistsError(f"{path}: 999 damaged copies are already beside it; move them away")
+
+
+def _set_aside_damaged(runs: list[Run]) -> None:
+    for run in runs:
+        if (why := damage(run.result_path)) is not None:
+            print(f"{why}: moved aside to {set_aside(run.result_path).name}")
 
 
 def conflict(run: Run) -> str | None:
     """Why ``run`` cannot reuse its result file or run folder (made with other settings), or None.
     A result also records the config it trained with, which must be the one the run would
     train with now: a changed default (``agents.recoil.DATASET_SETTINGS``) makes the result
-    another run's. (A run folder's checkpoint is checked against the config by ``train``.)"""
-    for path, recorded in ((run.result_path, _read_json(run.result_path)),
+    another run's. (A run folder's checkpoint is checked against the config by ``train``.) A
+    result that cannot be used is no conflict: it is set aside before the run (``set_aside``)."""
+    for path, recorded in ((run.result_path, finished_result(run.result_path)),
                            (run.run_dir / "run.json", _read_json(run.run_dir / "run.json"))):
         if recorded is None:
             continue
@@ -234,6 +278,26 @@ def execute(run: Run) -> dict:
     problem = conflict(run)
     if problem:
         raise ValueError(problem)
+    with checkpoints.holding(run.run_dir):  # before its files are written: another task of the run is refused
+        result = _execute(run, start)
+    try:
+        return check_result(result, run.result_path)  # what the table will read back, checked as it will be
+    except ResultError as e:
+        raise ResultError(f"{run.label}: its result is not written, since the table could not use it ({e}); "
+                          f"the run's log is {run.run_dir / 'log.csv'}") from None
+
+
+def _cached_returns(path: Path, episodes: int) -> np.ndarray | None:
+    """The final evaluation's returns kept in ``path``, if they are ``episodes`` numbers."""
+    cached = _read_json(path) or {}
+    returns = cached.get("returns")
+    if (cached.get("episodes") == episodes and isinstance(returns, list) and len(returns) == episodes
+            and all(isinstance(r, (int, float)) and not isinstance(r, bool) for r in returns)):
+        return np.array(returns, dtype=float)
+    return None
+
+
+def _execute(run: Run, start: float) -> dict:
     run.run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run.spec(), run.run_dir / "run.json")
     write_json({"host": socket.gethostname(), "pid": os.getpid(),
@@ -264,10 +328,8 @@ def execute(run: Run) -> dict:
     state = trained_state(run, dataset)
     final = None
     if run.final_episodes:
-        cached = _read_json(run.run_dir / "final.json")
-        if cached is not None and cached["episodes"] == run.final_episodes:
-            returns = np.array(cached["returns"])
-        else:
+        returns = _cached_returns(run.run_dir / "final.json", run.final_episodes)
+        if returns is None:
             returns = final_evaluation(run, dataset, state, run.final_episodes)
             write_json({"episodes": run.final_episodes, "returns": returns.tolist()}, run.run_dir / "final.json")
         final = {"episodes": run.final_episodes, "seed_base": FINAL_SEED_BASE,
@@ -303,11 +365,11 @@ def unfinished(runs: list[Run]) -> tuple[list[Run], list[tuple[Run, Run]]]:
     runs in the rows of the runs it stands for."""
     todo, twinned = [], []
     for run in runs:
-        if run.result_path.exists():
+        if finished_result(run.result_path) is not None:
             continue
         twins = [dataclasses.replace(run, dataset=dataset)
                  for dataset in expert_split_twins(ALGORITHMS[run.algorithm], run.dataset, run.options, run.sizes)]
-        twin = (next((t for t in twins if t.result_path.exists() and conflict(t) is None), None)
+        twin = (next((t for t in twins if finished_result(t.result_path) is not None and conflict(t) is None), None)
                 or next((t for t in todo if t in twins), None))
         if twin is None:
             todo.append(run)
@@ -340,11 +402,47 @@ def _import_ray():
     return ray
 
 
-def run_sweep(runs: list[Run], *, address: str | None = None, max_retries: int = 3, progress: bool = True
-              ) -> tuple[list[Run], list[tuple[Run, str]]]:
+class ClusterUnreachable(ConnectionError):
+    """No Ray cluster answered at the address given, or Ray refused to join it."""
+
+
+def join_ray(ray, address: str, timeout: float):
+    """``ray.init(address=address)``, given ``timeout`` seconds to answer: Ray's own wait for an
+    address that does not answer is long (half a minute and more) and ends in a traceback. The
+    attempt runs in a thread of its own, left behind (a daemon) if it outlasts the timeout."""
+    outcome: list = []
+
+    def attempt() -> None:
+        try:
+            outcome.append(ray.init(address=address))
+        except BaseException as e:  # noqa: BLE001 - handed to the caller's thread as it is
+            outcome.append(e)
+
+    thread = threading.Thread(target=attempt, name="ray.init", daemon=True)
+    thread.start()
+    thread.join(timeout)
+    start_one = ("start one with `RAY_worker_niceness=0 ray start --head` (see the README's cluster section), or "
+                 "leave --address out to start Ray here on every core")
+    if not outcome:
+        raise ClusterUnreachable(f"no Ray cluster answered at --address {address} within {timeout:g} s "
+                                 f"(--connect-timeout): check that one runs there and that its port is reachable from "
+                                 f"here (Ray Client listens on 10001 of the head), or {start_one}.")
+    if isinstance(outcome[0], ConnectionError):
+        if address == "auto":
+            raise ClusterUnreachable(f"--address auto joins a Ray cluster started on this machine, and none runs "
+                                     f"here: {start_one}.") from None
+        raise ClusterUnreachable(f"Ray could not join the cluster at --address {address}: {outcome[0]}") from None
+    if isinstance(outcome[0], BaseException):
+        raise outcome[0]
+    return outcome[0]
+
+
+def run_sweep(runs: list[Run], *, address: str | None = None, max_retries: int = 3, progress: bool = True,
+              connect_timeout: float = 60.0) -> tuple[list[Run], list[tuple[Run, str]]]:
     """Run every unfinished run as one Ray task (``num_cpus=1``) and write each result as it
     arrives; returns (finished now, failed with their errors). Starts a local Ray on every core,
-    or joins ``address`` (``auto``, ``ray://host:10001``), unless Ray is already initialised."""
+    or joins ``address`` (``auto``, ``ray://host:10001``; ``join_ray``, ``connect_timeout``
+    seconds), unless Ray is already initialised."""
     from tqdm import tqdm
 
     ray = _import_ray()
@@ -354,15 +452,19 @@ def run_sweep(runs: list[Run], *, address: str | None = None, max_retries: int =
     todo, twinned = unfinished(runs)
     _skipped(runs, todo, twinned)
     if not todo:
+        _set_aside_damaged([run for run, _ in twinned])
         return [], []
     if not ray.is_initialized():
         if address is None:
             # Ray runs its workers at nice 15, so any other process here (tests, a build) would
             # take the cores from the runs; a `ray start` node takes the variable from its shell.
             os.environ.setdefault("RAY_worker_niceness", "0")
-        context = ray.init(address=address)
+            context = ray.init()
+        else:
+            context = join_ray(ray, address, connect_timeout)
         if getattr(context, "dashboard_url", None):  # only with ray[default] installed
             print(f"Ray dashboard: http://{context.dashboard_url}")
+    _set_aside_damaged(todo + [run for run, _ in twinned])
     print(f"{len(todo)} runs on {int(ray.cluster_resources().get('CPU', 0))} CPUs "
           f"(results in {Path(todo[0].results_root)}, runs in {Path(todo[0].runs_root)})")
     task = ray.remote(num_cpus=1, max_retries=max_retries)(execute)
@@ -390,6 +492,7 @@ def run_in_process(runs: list[Run]) -> list[Run]:
     reference; also a way to debug one run)."""
     todo, twinned = unfinished(runs)
     _skipped(runs, todo, twinned)
+    _set_aside_damaged(todo + [run for run, _ in twinned])
     for run in todo:
         write_json(execute(run), run.result_path)
     return todo
@@ -413,7 +516,7 @@ def stand_ins(results_root: Path) -> dict[tuple[str, str, str], str]:
     done = _stems(results_root, "*/*/*.json")
     standing: dict[tuple[str, str, str], str] = {}
     for a, d, s in sorted(done):
-        result = _read_json(Path(results_root) / a / d / f"{s}.json")
+        result = finished_result(Path(results_root) / a / d / f"{s}.json")
         if result and a in ALGORITHMS:
             for twin in twin_cells(result):
                 if (a, twin, s) not in done:
@@ -424,14 +527,17 @@ def stand_ins(results_root: Path) -> dict[tuple[str, str, str], str]:
 def run_states(results_root: Path, runs_root: Path, algorithms: list[str] | None = None,
                datasets: list[str] | None = None, stems: list[str] | None = None,
                standing: dict[tuple[str, str, str], str] | None = None) -> list[tuple[str, str, str, str]]:
-    """(state, algorithm, dataset key, stem) over the grid: done (a result), twin (no result of its
-    own: a twin's result stands for it, ``stand_ins``, given or read here), running (a checkpoint
-    but no result: in progress, or interrupted and resumed by the next ``run``) or missing. An axis
-    left None is filled with what exists on disk (datasets: the twelve as well)."""
-    done = _stems(results_root, "*/*/*.json")
+    """(state, algorithm, dataset key, stem) over the grid: done (a result), damaged (a result file
+    that cannot be used, ``damage``: unfinished, set aside by the next ``run``), twin (no result of
+    its own: a twin's result stands for it, ``stand_ins``, given or read here), running (a
+    checkpoint but no result: in progress, or interrupted and resumed by the next ``run``) or
+    missing. An axis left None is filled with what exists on disk (datasets: the twelve as well)."""
+    files = _stems(results_root, "*/*/*.json")
+    damaged = {key for key in files if damage(Path(results_root) / key[0] / key[1] / f"{key[2]}.json")}
+    done = files - damaged
     twinned = stand_ins(results_root) if standing is None else standing
     started = {(a, d, s) for a, d, s in _stems(runs_root, "*/*/*") if (Path(runs_root) / a / d / s / "checkpoint.pt").exists()}
-    found = done | started
+    found = files | started
     algorithms = algorithms or sorted({a for a, _, _ in found})
     datasets = datasets or list_datasets() + sorted({d for _, d, _ in found} - set(list_datasets()))
     order = lambda s: (int(_STEM.fullmatch(s)["steps"]), s.partition("-")[2], int(_STEM.fullmatch(s)["seed"]))
@@ -441,8 +547,8 @@ def run_states(results_root: Path, runs_root: Path, algorithms: list[str] | None
         for dataset in datasets:
             for stem in stems:
                 key = (algorithm, dataset, stem)
-                states.append(("done" if key in done else "twin" if key in twinned else "running" if key in started
-                               else "missing", *key))
+                states.append(("done" if key in done else "damaged" if key in damaged else "twin" if key in twinned
+                               else "running" if key in started else "missing", *key))
     return states
 
 
@@ -450,9 +556,10 @@ def _status_line(state: str, algorithm: str, dataset: str, stem: str, results_ro
                  standing: dict[tuple[str, str, str], str]) -> str:
     line = f"{state:8} {algorithm:16} {dataset:30} {stem}"
     if state == "done":
-        result = _read_json(Path(results_root) / algorithm / dataset / f"{stem}.json")
-        if result:
-            line += f"  {_summary(result)}"
+        line += f"  {_summary(read_result(Path(results_root) / algorithm / dataset / f'{stem}.json'))}"
+    elif state == "damaged":
+        line += (f"  {damage(Path(results_root) / algorithm / dataset / f'{stem}.json')}: unfinished; "
+                 "`imitate-sweep run` with its options moves it aside and runs it again")
     elif state == "twin":
         line += f"  {standing[(algorithm, dataset, stem)]}'s run stands for it"
     elif state == "running":
@@ -523,6 +630,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--address", default=None,
                      help="join a Ray cluster: auto (a `ray start` node of this machine) or ray://HEAD:10001; "
                           "default: start Ray here on every core")
+    run.add_argument("--connect-timeout", type=float, default=60.0,
+                     help="seconds to wait for the cluster at --address to answer (default 60)")
     run.add_argument("--max-retries", type=int, default=3, help="Ray retries of a task whose worker died")
     folders(run)
 
@@ -547,17 +656,20 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = parse_arguments(_parser(), argv)
     try:
         if args.command == "run":
             _import_ray()  # before anything else: one line naming the extra
+            if not (args.connect_timeout > 0 and math.isfinite(args.connect_timeout)):
+                raise ValueError(f"--connect-timeout must be a positive number of seconds, got {args.connect_timeout}")
             runs = plan(args.algorithms, args.datasets, args.seeds, args.steps, eval_every=args.eval_every,
                         eval_episodes=args.eval_episodes, final_episodes=args.final_episodes,
                         precision=args.precision, compile=args.compile, options=options_of(args.options),
                         sizes=DatasetSizes.parse(args.sizes), runs_root=args.runs.resolve(),
                         results_root=args.results.resolve())
             try:
-                _, failed = run_sweep(runs, address=args.address, max_retries=args.max_retries)
+                _, failed = run_sweep(runs, address=args.address, max_retries=args.max_retries,
+                                      connect_timeout=args.connect_timeout)
             except KeyboardInterrupt:
                 print("\nimitate-sweep: interrupted; the same command resumes every unfinished run", file=sys.stderr)
                 return 130
@@ -572,6 +684,8 @@ def main(argv: list[str] | None = None) -> int:
                 stems = [Run("", "", seed, args.steps, precision=args.precision).stem for seed in args.seeds]
             elif args.seeds is not None or args.steps is not None:
                 raise ValueError("status: give --seeds and --steps together (or neither: what exists)")
+            elif args.precision != "fp32":
+                raise ValueError("status: --precision names the runs of --seeds and --steps; give them with it")
             standing = stand_ins(args.results)
             states = run_states(args.results, args.runs, args.algorithms, datasets, stems, standing)
             if not states:
@@ -579,15 +693,21 @@ def main(argv: list[str] | None = None) -> int:
                 return 0
             for state in states:
                 print(_status_line(*state, args.results, args.runs, standing))
-            counts = {s: sum(1 for st in states if st[0] == s) for s in ("done", "twin", "running", "missing")}
-            print(", ".join(f"{n} {s}" for s, n in counts.items() if n or s != "twin"))
+            counts = {s: sum(1 for st in states if st[0] == s) for s in ("done", "damaged", "twin", "running", "missing")}
+            print(", ".join(f"{n} {s}" for s, n in counts.items() if n or s not in ("twin", "damaged")))
             return 0
+        damaged: list[str] = []
         md, png = write_table(args.results, args.out, steps=args.steps, algorithms=args.algorithms,
-                              datasets=args.datasets)
+                              datasets=args.datasets, damaged=damaged)
         print(md.read_text())
         print(f"written {md} and {png}")
-        return 0
-    except (ValueError, ImportError, DatasetError, FileNotFoundError) as e:
+        for why in damaged:
+            print(f"imitate-sweep: left out of the table as unfinished: {why}", file=sys.stderr)
+        if damaged:
+            print("imitate-sweep: `imitate-sweep run` with those runs' options moves each aside and runs it again",
+                  file=sys.stderr)
+        return 1 if damaged else 0
+    except (ValueError, ImportError, DatasetError, FileNotFoundError, ConnectionError) as e:
         print(f"imitate-sweep: error: {e}", file=sys.stderr)
         return 2
 

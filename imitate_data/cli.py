@@ -96,13 +96,48 @@ def parse_files(items: list[str] | None) -> dict[str, str] | None:
     """``["random=a.hdf5", "expert=b.hdf5"]`` -> ``{"random": "a.hdf5", "expert": "b.hdf5"}``."""
     if not items:
         return None
-    files = {}
+    files: dict[str, str] = {}
     for item in items:
         level, sep, path = item.partition("=")
         if not sep or not level.strip() or not path.strip():
             raise ValueError(f"--file: bad item {item!r}; use LEVEL=PATH, e.g. expert=hopper_expert-v2.hdf5")
+        if level.strip() in files:
+            raise ValueError(f"--file: {level.strip()} is given twice ({files[level.strip()]} and {path.strip()}); "
+                             "give each level once.")
         files[level.strip()] = path.strip()
     return files
+
+
+_GIVEN = "_options_given"  # the namespace entry where _StoreOnce records what was given
+
+
+class _StoreOnce(argparse._StoreAction):
+    """An option of one value that refuses a second: argparse would keep the last without a word."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        given = namespace.__dict__.setdefault(_GIVEN, {})
+        if self.dest in given:
+            raise argparse.ArgumentError(self, f"given twice ({given[self.dest]!r}, then {values!r}); give it once")
+        given[self.dest] = values
+        super().__call__(parser, namespace, values, option_string)
+
+
+def parse_arguments(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """``parser.parse_args(argv)``, except that an option taking a value (``--steps 10``, its
+    subcommands' too) given twice is an error; those meant to repeat (``action="append"``:
+    ``--set``, ``--file``) still do, and refuse a repeated key themselves."""
+    def once(p: argparse.ArgumentParser) -> None:
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub in action.choices.values():
+                    once(sub)
+            elif type(action) is argparse._StoreAction and action.option_strings:
+                action.__class__ = _StoreOnce
+
+    once(parser)
+    args = parser.parse_args(argv)
+    vars(args).pop(_GIVEN, None)
+    return args
 
 
 def _load(args, name: str):
@@ -160,8 +195,11 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--quiet", action="store_true", help="no progress bars")
         p.add_argument("--sizes", default=None, help="a non-canonical variant, e.g. "
                        "offline_steps=5000,expert_trajectories=3 (its own Minari namespace)")
-    args = parser.parse_args(argv)
+    args = parse_arguments(parser, argv)
     try:
+        if args.command == "export" and args.format == "d4rl" and args.id is not None:
+            raise ValueError("--id names Minari datasets: it goes with --format minari, not d4rl (whose files are "
+                             "named after the dataset in --output).")
         args.sizes = DatasetSizes.parse(args.sizes)
         return args.func(args)
     except (ValueError, DatasetError, FileNotFoundError, EnvironmentUnavailable) as e:

@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from imitate_data.episode import Episode
+from imitate_data.files import machine_cores
 from imitate_data.registry import MAX_EPISODE_STEPS
 
 if TYPE_CHECKING:
@@ -198,9 +199,12 @@ class WorkerPool(ProcessPoolExecutor):
 
     @staticmethod
     def check_jobs(jobs: object) -> None:
-        if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
-            raise ValueError(f"jobs must be a whole number of processes, at least 1, not {jobs!r} "
-                             "(e.g. --jobs 2 on a machine with two free cores).")
+        """At least one process, and no more than the cores this process may use: more only
+        share them (the bytes are the same) and each holds an interpreter in memory."""
+        cores = machine_cores()
+        if not isinstance(jobs, int) or isinstance(jobs, bool) or not 1 <= jobs <= cores:
+            raise ValueError(f"jobs must be a whole number of processes from 1 to {cores} (--jobs; {cores}: the cores "
+                             f"this process may use), not {jobs!r}.")
 
 
 def mean_return(env: gym.Env, policy: Policy, base: int, episodes: int, progress: bool = True,

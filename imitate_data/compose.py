@@ -11,7 +11,10 @@ from __future__ import annotations
 import shutil
 from dataclasses import dataclass
 
+from gymnasium.envs.registration import EnvSpec
+
 from imitate_data import storage
+from imitate_data.envs import spec_from_json
 from imitate_data.episode import Episode
 from imitate_data.errors import DatasetError
 from imitate_data.storage import EnvLike, EpisodeLink
@@ -52,7 +55,7 @@ def metadata_problem(sid: str, meta: dict) -> str | None:
 def split_problem(sid: str, sources: dict[str, str], expert_source: str, expert_scores: tuple[float, float],
                   files: bool = False) -> str | None:
     """Why split ``sid`` must be composed again (it is derived data), or None. Its reference
-    scores are those of its expert source (zoo sources of a task share theirs). ``files``: also
+    scores and environment are those of its expert source (zoo sources of a task share theirs). ``files``: also
     open its HDF5 file (a build does; a load reads only the verified cache)."""
     if not storage.exists(sid):
         return f"{sid} is not built"
@@ -66,9 +69,17 @@ def split_problem(sid: str, sources: dict[str, str], expert_source: str, expert_
         return problem
     if storage.reference_scores(meta, sid) != expert_scores:
         return f"{sid}: its reference scores differ from those of its source {expert_source} (metadata was edited)"
+    if _recorded_env(meta, sid) != _recorded_env(storage.read_metadata(expert_source), expert_source):
+        return f"{sid}: its environment differs from that of its source {expert_source} (metadata was edited)"
     if files and (problem := storage.structure_problem(sid, meta)) is not None:
         return problem
     return None
+
+
+def _recorded_env(meta: dict, sid: str) -> EnvSpec | None:
+    """The environment spec ``meta`` records, parsed (specs written by other Minari releases compare
+    equal where they mean the same), or None."""
+    return spec_from_json(meta["env_spec"], sid) if "env_spec" in meta else None
 
 
 def _sources(rec: SplitRecipe, check: bool) -> tuple[dict[str, str], tuple[float, float], list[str]]:

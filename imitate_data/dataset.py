@@ -121,7 +121,7 @@ def make_ready(source: Source, plan: Plan, *, build: bool = True, progress: bool
     if not problems:
         return
     if not build:
-        raise DatasetError(f"{source.describe(comp)} is not ready: {'; '.join(problems)}. {source.build_hint(comp)}")
+        raise DatasetError(f"{source.describe(comp)} is not ready: {'; '.join(problems)}. {source.build_hint(plan)}")
     source.build(plan, progress=progress)
     problems = source.status(plan)
     if problems:

@@ -173,6 +173,22 @@ def safe_request(env: str | EnvSpec) -> tuple[str, dict, int | None, list[tuple[
     return spec.id, _check_kwargs(spec, env.kwargs or {}), steps, _check_wrappers(env.id, env.additional_wrappers)
 
 
+def check_recorded_env(spec: EnvSpec, where: str, expected: str) -> None:
+    """Refuse, where data enters (import, ``verify``), the recorded spec that ``make_env`` would
+    refuse later: another environment than ``expected`` (the task's), or anything ``safe_request``
+    refuses (entry points, wrappers, kwargs such as ``xml_file``). Where the task's package is not
+    installed (robotics) the id check is what can be made; the data still imports."""
+    if spec.id != expected:
+        raise EnvironmentRefused(f"{where}: the data records environment {spec.id!r}, not {expected!r}, the one its "
+                                 "task is evaluated in: refused, since its environment would be made from it.")
+    try:
+        safe_request(spec)
+    except EnvironmentRefused as e:
+        raise EnvironmentRefused(f"{where}: {e}") from None
+    except EnvironmentUnavailable:  # gymnasium-robotics missing: the arguments are checked where it is installed
+        pass
+
+
 def make_env(env: str | EnvSpec, **kwargs) -> gym.Env:
     """``gym.make`` of a registered task (an id, or a recorded ``EnvSpec`` checked by
     ``safe_request``; ``kwargs`` are the caller's own and pass through), with the failures known

@@ -8,3 +8,7 @@ class DatasetError(RuntimeError):
 
 class StorageError(DatasetError):
     """A folder cannot be written: read-only, not a folder, or without the free space needed."""
+
+
+class FolderInUse(StorageError):
+    """A folder another live process holds the lock of (a run training into it): refused at once, not waited for."""

@@ -10,7 +10,6 @@ import numpy as np
 
 from imitate_data import storage
 from imitate_data.dataset import ImitationDataset
-from imitate_data.episode import Episode
 from imitate_data.files import atomic_file, check_folder, clear_stale_files
 from imitate_data.registry import VERSION
 
@@ -82,11 +81,5 @@ def export_minari(dataset: ImitationDataset, prefix: str | None = None, root: Pa
             if isinstance(metadata.get(key), (list, tuple)):
                 metadata[key] = set(metadata[key])
         metadata["imitate_data"] = {**metadata.get("imitate_data", {}), "kind": "export", "exported_from": sid}
-        episodes, sources = [], []
-        with storage.episode_groups(sid) as groups:  # follows the external links into the sources
-            for i in range(len(groups)):
-                episode = groups[i]
-                episodes.append(Episode(**storage.read_episode(episode), seed=int(episode.attrs["seed"])))
-                sources.append(str(episode.attrs["source"]))
-        storage.write_minari_dataset(ids[split], spaces, metadata, episodes=episodes, sources=sources, root=root)
+        storage.write_minari_dataset(ids[split], spaces, metadata, copy_of=sid, root=root)
     return [ids[split] for split in dataset.minari_ids]

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from imitate_data.files import sha256_file
+from imitate_data.files import TensorFileError, load_tensors, sha256_file
 from imitate_data.nn import LOG_STD_MAX, LOG_STD_MIN, gaussian_log_density, tanh_log_det
 
 SHIPPED_ZOO = Path(__file__).resolve().parent / "zoo"
@@ -140,11 +140,25 @@ def load_policy(task: str, level: str, env_action_space=None, deterministic: boo
     if digest != entry["sha256"]:
         raise ValueError(
             f"{path} does not match zoo.json (sha256 {digest[:12]}... != {entry['sha256'][:12]}...): "
-            "the checkpoint is corrupt or was replaced; restore it from git "
-            f"(`git checkout -- {path}`)."
+            f"the checkpoint is corrupt or was replaced. {_restore_hint(path)}"
         )
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        state = load_tensors(path)
+    except TensorFileError as e:
+        raise ValueError(f"{path} is not a zoo policy: {e}. {_restore_hint(path)}") from None
+    keys = set(TanhGaussianActor(1, 1).state_dict())
+    if not isinstance(state, dict) or set(state) != keys or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        found = sorted(map(str, state)) if isinstance(state, dict) else type(state).__name__
+        raise ValueError(f"{path} is not a zoo policy: it holds {found}, not the tensors of an actor's state dict "
+                         f"({', '.join(sorted(keys))}). {_restore_hint(path)}")
     return ZooPolicy(state, name=level, deterministic=deterministic)
+
+
+def _restore_hint(path: Path) -> str:
+    if path.is_relative_to(SHIPPED_ZOO):
+        return f"Restore it from git (`git checkout -- {path}`)."
+    return (f"Replace it (and its sha256 in zoo.json) with an actor's state dict, or unset IMITATE_DATA_ZOO (now "
+            f"{zoo_dir()}) to use the shipped zoo.")
 
 
 def policy_hash(task: str, level: str) -> str | None:

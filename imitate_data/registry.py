@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import difflib
 import numbers
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 NAMESPACE = "imitate"
 VERSION = 0
@@ -109,10 +109,13 @@ class DatasetSizes:
         fields = {}
         for item in text.split(","):
             key, _, value = item.partition("=")
-            if key.strip() not in cls.__dataclass_fields__ or not value.strip().isdigit():
+            key = key.strip()
+            if key not in cls.__dataclass_fields__ or not value.strip().isdigit():
                 raise ValueError(f"--sizes: bad item {item!r}; use KEY=INT with KEY in "
                                  f"{', '.join(cls.__dataclass_fields__)}")
-            fields[key.strip()] = int(value)
+            if key in fields:  # which of two values was meant cannot be known
+                raise ValueError(f"--sizes: {key} is given twice ({fields[key]} and {int(value)}); give each key once.")
+            fields[key] = int(value)
         return cls(**fields)
 
     def n_expert(self, task: str, level: str) -> int:
@@ -135,6 +138,14 @@ class DatasetSizes:
         expert = "p" if self.expert_trajectories is None else str(self.expert_trajectories)
         return (f"{NAMESPACE}-o{self.offline_steps}-e{expert}-f{self.few_expert_trajectories}"
                 f"-x{self.expert_split_steps}-r{self.reference_episodes}-s{self.seed}")
+
+
+def sizes_argument(sizes: DatasetSizes) -> str:
+    """`` --sizes k=v,...`` for a non-canonical variant, else '': what every printed command adds
+    to name the variant it repairs."""
+    if sizes.is_canonical:
+        return ""
+    return " --sizes " + ",".join(f"{k}={v}" for k, v in asdict(sizes).items() if v is not None)
 
 
 @dataclass(frozen=True)

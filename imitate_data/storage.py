@@ -36,10 +36,11 @@ from gymnasium.envs.registration import EnvSpec
 
 from imitate_data.episode import EPISODE_KEYS, Episode, content_digest, episode_digest
 from imitate_data.errors import DatasetError
-from imitate_data.files import (atomic_write_text, check_folder, clear_stale_staging, file_lock, sha256_file,
-                                staging_dir, writing)
+from imitate_data.files import (atomic_write_text, available_memory, check_folder, clear_stale_staging, file_lock,
+                                format_bytes, sha256_file, staging_dir, writing)
 from imitate_data.hdf5_direct import EpisodeReader, Unsupported
 from imitate_data.packed import FLOAT_KEYS, split_rows
+from imitate_data.registry import DatasetSizes, sizes_argument
 
 CACHE_DIR = "transitions"
 CACHE_FORMAT = 2
@@ -185,21 +186,37 @@ def missing_sources(dataset_id: str, root: Path | None = None) -> list[str]:
     return [sid for sid in sources if not (dataset_path(sid, root) / "data" / "main_data.hdf5").is_file()]
 
 
+def command_arguments(metadata: dict) -> str:
+    """The ``NAME [--source S] [--sizes ...]`` of the composition a split's metadata records: what
+    a printed command needs to name exactly that dataset (a variant's own namespace, an import)."""
+    recorded = metadata.get("imitate_data", {})
+    try:
+        sizes = sizes_argument(DatasetSizes(**recorded.get("sizes", {})))
+    except (TypeError, ValueError):  # damaged provenance: the command cannot name the variant
+        sizes = " --sizes SIZES"
+    source = recorded.get("source")  # recorded by imports only: ours are the default source
+    return f"{recorded.get('composition', 'NAME')}{f' --source {source}' if source else ''}{sizes}"
+
+
 def missing_sources_message(dataset_id: str, missing: list[str], root: Path | None = None) -> str:
     """What to do about ``missing_sources``: copy them too, or export a standalone copy."""
-    name = read_metadata(dataset_id, root).get("imitate_data", {}).get("composition", "NAME")
+    metadata = read_metadata(dataset_id, root)
+    inputs = (" (with the --file or --d4rl-dir it was imported from)"
+              if metadata.get("imitate_data", {}).get("source") == "d4rl" else "")
     folders = ", ".join(str(dataset_path(sid, root)) for sid in missing)
     return (f"{dataset_id} links to the episodes of {', '.join(missing)}, which {'is' if len(missing) == 1 else 'are'} "
             f"not in the Minari root {_root(root)} (a split holds links to its sources, not their data). Copy the "
             f"source folder{'s' if len(missing) > 1 else ''} too ({folders}), or make a standalone copy with "
-            f"`imitate-data export {name} --format minari` where the sources are.")
+            f"`imitate-data export {command_arguments(metadata)} --format minari`{inputs} where the sources are.")
 
 
 def write_minari_dataset(dataset_id: str, env: EnvLike, metadata: dict,
                          episodes: list[Episode] | None = None, sources: list[str] | None = None,
-                         links: list[EpisodeLink] | None = None, root: Path | None = None) -> None:
+                         links: list[EpisodeLink] | None = None, copy_of: str | None = None,
+                         root: Path | None = None) -> None:
     """Write a Minari dataset atomically: own ``episodes`` (tagged by ``sources``, e.g.
-    'random'/'expert'), or ``links`` to episodes of datasets that already exist (in the same root)."""
+    'random'/'expert'), ``links`` to episodes of datasets that already exist (in the same root), or
+    a copy of every episode of dataset ``copy_of`` (of the current root; ``copy_episodes``)."""
     from minari import __version__ as minari_version
     from minari.dataset.minari_storage import MinariStorage
 
@@ -221,6 +238,8 @@ def write_minari_dataset(dataset_id: str, env: EnvLike, metadata: dict,
                                         "source": source, "sha256": sha})
                     digests.append(sha)
                 total_steps = sum(len(e) for e in episodes)
+            elif copy_of is not None:
+                digests, total_steps = copy_episodes(copy_of, f)
             else:
                 for i, link in enumerate(links):
                     target = os.path.relpath(dataset_path(link.source_id, root) / "data" / "main_data.hdf5",
@@ -236,6 +255,29 @@ def write_minari_dataset(dataset_id: str, env: EnvLike, metadata: dict,
         storage.update_metadata({"dataset_size": storage.get_size()})
         written = json.loads((data / "metadata.json").read_text())  # the values as JSON gives them back
         storage.update_metadata({"metadata_sha256": metadata_digest(written)})
+
+
+def copy_episodes(dataset_id: str, f: h5py.File) -> tuple[list[str], int]:
+    """Every episode of ``dataset_id`` (through its links) copied into ``f`` as ``episode_<i>``,
+    each checked against its sha256 first, so that damaged data is refused rather than given a
+    new digest; returns (digests, steps). HDF5 copies each group in one call (datasets,
+    ``infos`` and attributes): an export of a million transitions costs a few seconds, not the
+    minutes of reading every array into Python and writing it back."""
+    metadata = read_metadata(dataset_id)
+    digests, steps = [], 0
+    with episode_groups(dataset_id) as groups:
+        for i in range(len(groups)):
+            arrays, attrs = groups.read(i)
+            digest = episode_digest(*(arrays[key] for key in EPISODE_KEYS))
+            steps += len(arrays["rewards"])
+            del arrays  # views of the memory maps, which close with the files
+            if digest != attrs["sha256"]:
+                raise DatasetError(f"{dataset_id} episode {i} does not match its sha256: the Minari data is damaged, "
+                                   f"and is not copied. {_verify_hint(metadata)}")
+            f.copy(groups[i], f"episode_{i}")
+            f[f"episode_{i}"].attrs["id"] = i  # its index here, not in the dataset it came from
+            digests.append(digest)
+    return digests, steps
 
 
 # The metadata that decides results (what the data is, its spaces and environment, the
@@ -453,6 +495,13 @@ def flatten(dataset_id: str, progress: bool = False, root: Path | None = None) -
         first, _ = groups.read(0)
         obs_dim, act_dim = first["observations"].shape[1], first["actions"].shape[1]
         del first
+        # The flat arrays, and the packed block write_cache concatenates from them: checked before
+        # they are allocated, since pages of an array too large are refused only when touched.
+        need = n * ((2 * obs_dim + act_dim + 1) * 4 * 2 + 3) + n_episodes * (8 + obs_dim * 4)
+        if (free := available_memory()) is not None and need > free:
+            raise DatasetError(f"{dataset_id}: its transition cache is made in memory and needs about "
+                               f"{format_bytes(need)} for {n} transitions, but {format_bytes(free)} are available: "
+                               "free memory, or build a smaller variant (--sizes offline_steps=...).")
         out = {
             "observations": np.empty((n, obs_dim), np.float32),
             "next_observations": np.empty((n, obs_dim), np.float32),
@@ -510,8 +559,7 @@ def flatten(dataset_id: str, progress: bool = False, root: Path | None = None) -
 
 
 def _verify_hint(metadata: dict) -> str:
-    return (f"`imitate-data verify {metadata.get('imitate_data', {}).get('composition', 'NAME')}` names what and "
-            "how to repair it.")
+    return f"`imitate-data verify {command_arguments(metadata)}` names what is damaged and the command that repairs it."
 
 
 def write_cache(dataset_id: str, arrays: dict[str, np.ndarray], root: Path | None = None) -> None:
@@ -630,9 +678,7 @@ def _cache_problem(dataset_id: str, folder: Path, manifest: dict, text: str, che
 
 def cache_fix(dataset_id: str, root: Path | None = None) -> str:
     """How to remake a damaged cache: it is derived from the (verified) Minari files."""
-    name = read_metadata(dataset_id, root).get("imitate_data", {}).get("composition", "NAME")
-    return (f"The cache is derived data: load_dataset(..., build=True) or `imitate-data build {name}` (with the "
-            "--sizes/--source the dataset was built with) remakes it from the Minari files.")
+    return f"The cache is derived data: {_verify_hint(read_metadata(dataset_id, root))}"
 
 
 def load_cache(dataset_id: str, root: Path | None = None) -> dict[str, np.ndarray]:

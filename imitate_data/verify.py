@@ -11,6 +11,7 @@ import numpy as np
 from tqdm import tqdm
 
 from imitate_data import compose, sources, storage
+from imitate_data.envs import EnvironmentRefused, check_recorded_env, spec_from_json
 from imitate_data.errors import DatasetError
 from imitate_data.registry import DatasetSizes
 
@@ -21,8 +22,9 @@ def _inside(space, array: np.ndarray) -> bool:
             and bool(np.all(array >= space.low)) and bool(np.all(array <= space.high)))
 
 
-def verify_minari_dataset(dataset_id: str, progress: bool = False) -> list[str]:
-    """Problems found in one Minari dataset (empty list: it is sound)."""
+def verify_minari_dataset(dataset_id: str, progress: bool = False, env_id: str | None = None) -> list[str]:
+    """Problems found in one Minari dataset (empty list: it is sound). ``env_id``: the environment
+    its recorded spec must name (``check_recorded_env``); None: only that the spec parses."""
     from minari.dataset.minari_storage import MinariStorage
 
     try:
@@ -33,6 +35,13 @@ def verify_minari_dataset(dataset_id: str, progress: bool = False) -> list[str]:
     problems: list[str] = []
     if "imitate_data" in metadata and (problem := compose.metadata_problem(dataset_id, metadata)) is not None:
         problems.append(problem)  # edited reference scores, spaces, env spec or recipe
+    if "env_spec" in metadata:  # what make_env would refuse, found here rather than at the first evaluation
+        try:
+            spec = spec_from_json(metadata["env_spec"], dataset_id)
+            if env_id is not None:
+                check_recorded_env(spec, dataset_id, env_id)
+        except EnvironmentRefused as e:
+            problems.append(str(e))
     digests: list[str] = []
     steps = 0
     try:
@@ -89,7 +98,7 @@ def verify(name: str, sizes: DatasetSizes = DatasetSizes(), progress: bool = Tru
         copied = [storage.missing_sources_message(sid, gone) for sid in recipe.split_ids.values()
                   if storage.exists(sid) and (gone := storage.missing_sources(sid))]  # a split copied alone
         return [f"{sid} is not built" for sid in missing] + copied
-    problems = [p for sid in ids for p in verify_minari_dataset(sid, progress)]
+    problems = [p for sid in ids for p in verify_minari_dataset(sid, progress, found.expected_env(plan))]
     # Zoo data is also checked against the shipped policies; imports have no inputs here to compare.
     try:
         problems += found.status(plan)

@@ -95,6 +95,41 @@ def test_a_minari_input_naming_code_is_refused_at_import(fresh_root, tmp_path):
     assert not marker.exists()
 
 
+CRAFTED_SPECS = {
+    "unknown environment": EnvSpec(id="Evil-v0", entry_point="gymnasium.envs.mujoco.hopper_v5:HopperEnv"),
+    "xml_file": EnvSpec(id="Hopper-v5", entry_point="gymnasium.envs.mujoco.hopper_v5:HopperEnv",
+                        kwargs={"xml_file": "/etc/passwd"}),
+    "another task's environment": gym.spec("Walker2d-v5"),
+}
+
+
+@pytest.mark.parametrize("attack", sorted(CRAFTED_SPECS))
+def test_a_crafted_minari_env_spec_is_refused_at_import(attack, fresh_root):
+    """Reference scores recorded, so the import itself makes no environment: the spec is checked
+    as the data enters, not at the first evaluation."""
+    tiny_minari_sources(spec=CRAFTED_SPECS[attack])
+    with pytest.raises(EnvironmentRefused, match=r"mujoco/hopper/(expert|simple)-v0: "):
+        load_dataset("hopper-random+expert", source="minari", sizes=SMALL, progress=False)
+    assert not list(fresh_root.glob("imitate-minari*/**/metadata.json"))
+
+
+@pytest.mark.parametrize("attack", sorted(CRAFTED_SPECS))
+def test_verify_refuses_a_crafted_env_spec_of_an_import(attack, fresh_root, capsys):
+    """An import whose recorded spec was changed afterwards, its metadata checksum taken again."""
+    tiny_minari_sources()
+    ds = load_dataset("hopper-random+expert", source="minari", sizes=SMALL, progress=False)
+    path = storage.dataset_path(ds.minari_ids["offline"]) / "data" / "metadata.json"
+    meta = json.loads(path.read_text())
+    meta["env_spec"] = CRAFTED_SPECS[attack].to_json()
+    meta["metadata_sha256"] = storage.metadata_digest(meta)
+    path.write_text(json.dumps(meta))
+    problems = verify("hopper-random+expert", SMALL, progress=False, source="minari")
+    assert any(p.startswith(f"{ds.minari_ids['offline']}: ") and "environment" in p for p in problems), problems
+    assert data_cli(["verify", "hopper-random+expert", "--source", "minari", "--sizes", SIZES, "--quiet"]) == 1
+    follow(capsys.readouterr().out.split("Repair with: ")[1], capsys)  # the split is composed again
+    assert verify("hopper-random+expert", SMALL, progress=False, source="minari") == []
+
+
 def test_a_malformed_env_spec_is_a_clear_error():
     with pytest.raises(EnvironmentRefused, match="imitate-x/offline-v0: the recorded env_spec cannot be read"):
         make_dataset_env({"dataset_id": "imitate-x/offline-v0", "env_spec": "{not json"})
@@ -438,19 +473,54 @@ def test_interrupted_writes_leave_no_temporary_files_after_the_next_start(run_di
     assert not any(path.exists() for path in stale)
 
 
-def test_a_checkpoint_of_an_older_version_still_resumes(run_dir, small_dataset):
+@pytest.mark.parametrize("removed", [("sha256", "dataset", "format"), ("dataset",), ("name",),
+                                     ("dataset/content_sha256",), ("dataset/sizes",)])
+def test_a_checkpoint_without_its_identity_is_refused(removed, run_dir, small_dataset):
+    """Fields removed (and the sha256 taken again, as an editor would): nothing says what it was
+    trained on any more, so it is refused, never resumed with a warning on other data."""
     import torch
 
     from agents import train
+    from agents.checkpoint import CheckpointError, state_digest
 
     out, _ = run_dir
     state = torch.load(out / "checkpoint.pt", weights_only=True)
-    for key in ("sha256", "dataset", "format"):
-        del state[key]
+    for key in removed:
+        parent, _, child = key.partition("/")
+        del (state[parent] if child else state)[child or parent]
+    if "sha256" in state:
+        state["sha256"] = state_digest(state)
     torch.save(state, out / "checkpoint.pt")
-    with pytest.warns(UserWarning, match="written before checkpoints carried a hash"):
-        history = train("bc", small_dataset, out_dir=out, resume=True, **RUN)
-    assert history[-1]["step"] == 20
+    other = dataclasses.replace(small_dataset, name="hopper-medium+expert",
+                                metadata={**small_dataset.metadata, "content_sha256": "0" * 64})
+    with pytest.raises(CheckpointError, match=rf"{out / 'checkpoint.pt'} (lacks|records its dataset).*not resumed"
+                                              r".*--overwrite"):
+        train("bc", other, out_dir=out, resume=True, **RUN)
+
+
+def test_a_checkpoint_holding_a_pickle_is_refused_without_torch_s_advice(run_dir, small_dataset, tmp_path):
+    import torch
+
+    from agents import train
+    from agents.checkpoint import CheckpointError
+
+    out, _ = run_dir
+    marker = tmp_path / "ran"
+    torch.save({"algorithm": _PickleRunning(marker)}, out / "checkpoint.pt")  # a valid zip; its pickle runs a command
+    with pytest.raises(CheckpointError) as caught:
+        train("bc", small_dataset, out_dir=out, resume=True, **RUN)
+    assert str(out / "checkpoint.pt") in str(caught.value) and "nothing in it was run" in str(caught.value)
+    assert "weights_only" not in str(caught.value) and not marker.exists()
+
+
+class _PickleRunning:
+    """Unpickled by a full ``torch.load``, it would create ``marker``: what a hostile file does."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
 
 
 @pytest.mark.parametrize("make", ["file", "unwritable"])
@@ -674,3 +744,116 @@ def test_an_export_folder_that_is_a_file_is_a_clear_error(copy_root, tmp_path, c
                          "--quiet"]) == 2
         assert f"{target} is a file, not a folder" in capsys.readouterr().err
     assert target.read_text() == "a file"
+
+
+# --- every printed repair hint is the exact command that repairs what it names -------------------
+
+def follow(message: str, capsys) -> str:
+    """Run the first command in backticks of ``message`` as a user would paste it, after checking
+    that it names this variant (a hint without --sizes would build the canonical dataset, and
+    leave the variant as it was); returns what it printed."""
+    import re
+    import shlex
+    import subprocess
+
+    commands = re.findall(r"`((?:imitate-data|rm) [^`]+)`", message)
+    assert commands, f"no command in: {message}"
+    argv = shlex.split(commands[0])
+    if argv[0] == "rm":
+        subprocess.run(argv, check=True)
+        return ""
+    assert "--sizes" in argv and DatasetSizes.parse(argv[argv.index("--sizes") + 1]) == SMALL, commands[0]
+    capsys.readouterr()
+    code = data_cli(argv[1:] + ["--quiet"])
+    out, err = capsys.readouterr()
+    assert code == (1 if argv[1] == "verify" else 0), err
+    return out + err
+
+
+def test_a_damaged_cache_of_a_variant_is_repaired_by_its_hint(copy_root, small_dataset, capsys):
+    _flip(_cache() / "transitions.npy", _cache().joinpath("transitions.npy").stat().st_size - 7)
+    with pytest.raises(DatasetError) as caught:
+        load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    follow(str(caught.value), capsys)
+    ds = load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    np.testing.assert_array_equal(ds.offline.observations, small_dataset.offline.observations)
+
+
+def test_an_unreadable_source_names_force_and_force_repairs_it(copy_root, small_dataset, capsys):
+    path = storage.dataset_path(source_id("hopper", "random", SMALL)) / "data" / "main_data.hdf5"
+    with open(path, "r+b") as f:
+        f.truncate(path.stat().st_size // 2)
+    for attempt in (lambda: load_dataset("hopper-random+expert", sizes=SMALL, progress=False),
+                    lambda: data_cli(["build", "hopper-random+expert", "--sizes", SIZES, "--quiet"])):
+        try:
+            assert attempt() == 2
+            message = capsys.readouterr().err
+        except DatasetError as e:
+            message = str(e)
+        assert "cannot be read" in message and "--force" in message, message
+    follow(message, capsys)
+    ds = load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    np.testing.assert_array_equal(ds.offline.observations, small_dataset.offline.observations)  # the same bytes again
+    assert verify("hopper-random+expert", SMALL, progress=False) == []
+
+
+def test_a_damaged_source_episode_leads_through_verify_to_its_repair(copy_root, small_dataset, capsys):
+    with h5py.File(storage.dataset_path(source_id("hopper", "random", SMALL)) / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_3/rewards"][0] += 1.0
+    shutil.rmtree(_cache())
+    with pytest.raises(DatasetError, match="does not match its sha256") as caught:
+        load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+    printed = follow(str(caught.value), capsys)  # verify: what is damaged, and the command that repairs it
+    assert "Repair with: `imitate-data build hopper-random+expert --force" in printed
+    follow(printed, capsys)
+    assert verify("hopper-random+expert", SMALL, progress=False) == []
+    ds = load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    np.testing.assert_array_equal(ds.offline.rewards, small_dataset.offline.rewards)
+
+
+def test_a_variant_not_built_names_the_build_that_makes_it(fresh_root, capsys):
+    with pytest.raises(DatasetError, match="is not ready") as caught:
+        load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    follow(str(caught.value), capsys)
+    assert len(load_dataset("hopper-random+expert", sizes=SMALL, build=False).offline) > SMALL.offline_steps
+
+
+def test_a_cache_folder_replaced_by_a_symlink_is_a_clear_error_and_its_hint_repairs_it(copy_root, tmp_path, capsys):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "mine.txt").write_text("not the package's")
+    shutil.rmtree(_cache())
+    _cache().symlink_to(elsewhere)
+    with pytest.raises(DatasetError, match=rf"{_cache()} is a symbolic link") as caught:
+        load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+    assert (elsewhere / "mine.txt").read_text() == "not the package's"  # neither written through nor removed
+    follow(str(caught.value), capsys)
+    assert not _cache().is_symlink() and (elsewhere / "mine.txt").exists()
+    assert len(load_dataset("hopper-random+expert", sizes=SMALL, progress=False).offline) > 0
+    assert not _cache().is_symlink()
+
+
+def test_a_split_copied_without_its_sources_names_the_export_that_stands_alone(copy_root, tmp_path, monkeypatch,
+                                                                                capsys):
+    split = COMP.split_id("offline", SMALL)
+    alone = tmp_path / "alone"
+    shutil.copytree(storage.dataset_path(split), alone / split)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(alone))
+    with pytest.raises(DatasetError, match="links to the episodes of") as caught:
+        with storage.episode_groups(split) as groups:
+            groups[0]
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(copy_root))  # "where the sources are"
+    follow(str(caught.value), capsys)
+    exported = split.replace("/", "-export/", 1)
+    assert verify_minari_dataset(exported) == []
+    assert storage.read_metadata(exported)["content_sha256"] == storage.read_metadata(split)["content_sha256"]
+
+
+def test_a_damaged_cache_of_a_d4rl_import_is_repaired_by_the_command_verify_prints(fresh_root, tmp_path, capsys):
+    ds = _imported("d4rl", tmp_path)
+    _flip(storage.dataset_path(ds.minari_ids["expert"]) / storage.CACHE_DIR / "transitions.npy", 200)
+    assert data_cli(["verify", "hopper-random+expert", "--source", "d4rl", "--sizes", SIZES, "--quiet"]) == 1
+    printed = capsys.readouterr().out
+    assert "--file expert=" in printed and "--file random=" in printed  # the files it was imported from
+    follow(printed.split("Repair with: ")[1], capsys)
+    assert verify("hopper-random+expert", SMALL, progress=False, source="d4rl") == []

@@ -11,7 +11,7 @@ the name users give (``load_dataset(source=...)``, ``--source``).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol
 
@@ -71,8 +71,8 @@ class Source(Protocol):
     def describe(self, comp: Composition) -> str:
         """``comp`` named for messages (imports say their source)."""
 
-    def build_hint(self, comp: Composition) -> str:
-        """How to make ``comp`` ready, for the error of a load that may not build."""
+    def build_hint(self, plan: Plan) -> str:
+        """The command that makes ``plan`` ready, for the error of a load that may not build."""
 
     def repair(self, comp: Composition, sizes: DatasetSizes, plan: Plan | None, damaged: list[str | None]) -> str:
         """The cheapest command that repairs a composition whose ``damaged`` sources (ids; ``[None]``
@@ -87,6 +87,9 @@ class Source(Protocol):
 
     def make_env(self, comp: Composition, metadata: dict, **kwargs) -> gym.Env:
         """The environment to evaluate in (``ImitationDataset.make_env``)."""
+
+    def expected_env(self, plan: Plan) -> str:
+        """The environment id ``plan``'s data must record: the one its task is evaluated in."""
 
     def evaluation_note(self, comp: Composition, metadata: dict) -> str:
         """How far scores measured in ``make_env()`` compare with the papers'."""
@@ -117,19 +120,13 @@ def software_versions() -> dict[str, str | None]:
     return {name: installed_version(name) for name in RECORDING_STACK}
 
 
-def sizes_argument(sizes: DatasetSizes) -> str:
-    """`` --sizes k=v,...`` for a non-canonical variant, else ''."""
-    if sizes.is_canonical:
-        return ""
-    return " --sizes " + ",".join(f"{k}={v}" for k, v in asdict(sizes).items() if v is not None)
-
-
 def source_problem(sid: str, fmt: int, absent: str, format_words: tuple[str, str],
                    current: Callable[[dict], str | None]) -> str | None:
     """Why source dataset ``sid`` cannot be used as it is, or None: it is ``absent`` (e.g. "is not
     built"), of another format than ``fmt`` (``format_words``: how to name the format found and
-    this package's), its metadata fails ``compose.metadata_problem``, or ``current`` says why its
-    recorded provenance (``imitate_data`` of its metadata) no longer matches."""
+    this package's), its metadata fails ``compose.metadata_problem``, its HDF5 file does not open or
+    count its episodes (``storage.structure_problem``), or ``current`` says why its recorded
+    provenance (``imitate_data`` of its metadata) no longer matches."""
     if not storage.exists(sid):
         return f"{sid} {absent}"
     meta = storage.read_metadata(sid)
@@ -137,6 +134,8 @@ def source_problem(sid: str, fmt: int, absent: str, format_words: tuple[str, str
     if recorded.get("format") != fmt:
         return f"{sid} has {format_words[0]} {recorded.get('format')}, this package {format_words[1]} {fmt}"
     if (problem := metadata_problem(sid, meta)) is not None:
+        return problem
+    if (problem := storage.structure_problem(sid, meta)) is not None:  # a truncated file: only remaking it mends it
         return problem
     return current(recorded)
 

@@ -13,7 +13,9 @@ last step of each terminated episode: its next state was never recorded, and
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import shlex
 import warnings
 from collections import Counter
 from pathlib import Path
@@ -22,6 +24,7 @@ import gymnasium as gym
 import h5py
 import numpy as np
 
+from imitate_data import storage
 from imitate_data.collect import WorkerPool
 from imitate_data.episode import Episode
 from imitate_data.errors import DatasetError
@@ -202,6 +205,18 @@ class D4RLSource(ImportedSource):
         if inputs.download:
             raise ValueError("download=True is for source='minari'; D4RL files are given with files= or folder=.")
         return {lvl: Input(str(p), (p,)) for lvl, p in d4rl_paths(comp.task, levels, inputs.files, inputs.folder).items()}
+
+    def input_arguments(self, plan: ImportPlan | None) -> str:
+        files: dict[str, str] = {}
+        if plan is not None and plan.inputs is not None:
+            files = {level: str(inp.files[0].resolve()) for level, inp in plan.inputs.items()}
+        elif plan is not None:  # as recorded: each source's metadata names the file it was imported from
+            with contextlib.suppress(DatasetError, KeyError, IndexError, TypeError):
+                files = {level: storage.read_metadata(sid)["imitate_data"]["inputs"][0]["path"]
+                         for level, sid in plan.source_ids.items()}
+        if not files:
+            return super().input_arguments(plan)
+        return "".join(f" --file {level}={shlex.quote(path)}" for level, path in files.items())
 
     def dims(self, plan: ImportPlan, level: str) -> tuple[int, int]:
         shapes = _d4rl_header(Path(plan.inputs[level].label))

@@ -24,12 +24,13 @@ import numpy as np
 from imitate_data import compose, storage
 from imitate_data.collect import WorkerPool
 from imitate_data.compose import SplitRecipe
-from imitate_data.envs import make_dataset_env
+from imitate_data.envs import check_recorded_env, make_dataset_env
 from imitate_data.episode import Episode
 from imitate_data.errors import DatasetError
 from imitate_data.files import sha256_file
-from imitate_data.registry import D4RL_REF_SCORES, NAMESPACE, VERSION, Composition, DatasetSizes, env_id, parse_name
-from imitate_data.sources.base import Inputs, Plan, checked_scores, package_version, sizes_argument, source_problem
+from imitate_data.registry import (D4RL_REF_SCORES, NAMESPACE, VERSION, Composition, DatasetSizes, env_id, parse_name,
+                                   sizes_argument)
+from imitate_data.sources.base import Inputs, Plan, checked_scores, package_version, source_problem
 from imitate_data.storage import EnvSpaces
 
 FORMAT = 0  # of imported sources; another value makes them stale
@@ -179,6 +180,11 @@ class ImportedSource:
         """The last part of our id of an imported input: its level."""
         return level
 
+    def input_arguments(self, plan: ImportPlan | None) -> str:
+        """The command-line arguments naming ``plan``'s inputs, for a printed command (the inputs
+        it was given, else those its sources record); ``inputs_hint`` where neither is known."""
+        return f" {self.inputs_hint}"
+
     # --- the protocol ---
 
     def namespace(self, sizes: DatasetSizes) -> str:
@@ -205,7 +211,7 @@ class ImportedSource:
         if not storage.exists(split_ids["offline"]):
             raise DatasetError(f"{comp.name} has not been imported from {self.name} ({split_ids['offline']} is not in "
                                f"{storage.minari_root()}): import it with `imitate-data build {comp.name} --source "
-                               f"{self.name} {self.inputs_hint}` or "
+                               f"{self.name} {self.inputs_hint}{sizes_argument(sizes)}` or "
                                f"load_dataset({comp.name!r}, source={self.name!r}, ...).")
         return self._recorded_plan(comp, sizes, storage.read_metadata(split_ids["offline"])["imitate_data"], split_ids)
 
@@ -275,6 +281,9 @@ class ImportedSource:
             storage.check_room(plan.folder, 3 * sum(path.stat().st_size for level in stale
                                                     for path in plan.inputs[level].files) + (1 << 20))
             loaded = {level: self.read(plan, level) for level in stale}
+            for level, imported in loaded.items():  # what make_env would refuse later, refused as it enters
+                if imported.spaces.spec is not None:
+                    check_recorded_env(imported.spaces.spec, plan.inputs[level].label, self.expected_env(plan))
             expert_id = plan.source_ids[plan.expert_level]
             if plan.expert_level in loaded:
                 expert = loaded[plan.expert_level]
@@ -320,16 +329,19 @@ class ImportedSource:
     def describe(self, comp: Composition) -> str:
         return f"{comp.name} (source={self.name!r})"
 
-    def build_hint(self, comp: Composition) -> str:
-        return "load_dataset(..., build=True) imports it."
+    def _command(self, comp: Composition, sizes: DatasetSizes, plan: ImportPlan | None, force: bool = False) -> str:
+        return (f"`imitate-data build {comp.name} --source {self.name}{self.input_arguments(plan)}"
+                f"{' --force' if force else ''}{sizes_argument(sizes)}`")
+
+    def build_hint(self, plan: ImportPlan) -> str:
+        return f"Import it with {self._command(plan.composition, plan.sizes, plan)}, or load_dataset(..., build=True)."
 
     def repair(self, comp: Composition, sizes: DatasetSizes, plan: Plan | None, damaged: list[str | None]) -> str:
-        build = f"`imitate-data build {comp.name} --source {self.name} {self.inputs_hint}{sizes_argument(sizes)}`"
         if damaged:
-            folders = ([storage.dataset_path(sid) for sid in damaged] if plan is not None
-                       else [storage.minari_root() / self.namespace(sizes) / comp.task])
-            return f"delete {', '.join(map(str, folders))}, then {build} with the original data"
-        return f"{build} (composes the splits and their caches again)"
+            return (f"{self._command(comp, sizes, plan, force=True)} (imports the sources again: "
+                    f"{', '.join(map(str, damaged)) if plan is not None else 'the record of the import'} is damaged "
+                    "or stale)")
+        return f"{self._command(comp, sizes, plan)} (composes the splits and their caches again)"
 
     def own_composition(self, name: str) -> Composition:
         """A composition name recorded in this source's data (its own names, or the registry's)."""
@@ -370,6 +382,10 @@ class ImportedSource:
 
     def make_env(self, comp: Composition, metadata: dict, **kwargs) -> gym.Env:
         return make_dataset_env(metadata, **kwargs)
+
+    def expected_env(self, plan: Plan) -> str:
+        fixed = self.expected_dims(plan)  # the robotics tasks name their environment there
+        return fixed[0] if fixed is not None else env_id(plan.composition.task)
 
     def evaluation_note(self, comp: Composition, metadata: dict) -> str:
         return metadata["imitate_data"]["evaluation_note"]

@@ -182,6 +182,9 @@ class MinariSource(ImportedSource):
     def robotics(comp: Composition) -> RoboticsTask | None:
         return ROBOTICS_TASKS.get(comp.task)
 
+    def input_arguments(self, plan: ImportPlan | None) -> str:
+        return ""  # the inputs are the Minari datasets of the root, found by name
+
     def minari_id(self, comp: Composition, level: str) -> str:
         if (robotics := self.robotics(comp)) is not None:
             return robotics.minari_id(comp.task, level)

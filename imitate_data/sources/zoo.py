@@ -19,9 +19,9 @@ from imitate_data.collect import WorkerPool, base_seed, collect, mean_return
 from imitate_data.compose import SplitRecipe
 from imitate_data.errors import DatasetError
 from imitate_data.registry import (D4RL_REF_SCORES, MAX_EPISODE_STEPS, Composition, DatasetSizes, env_id,
-                                   list_datasets, parse_name, source_id)
+                                   list_datasets, parse_name, sizes_argument, source_id)
 from imitate_data.sources.base import (Inputs, Plan, checked_scores, package_version, random_policy_return,
-                                       sizes_argument, software_versions, source_problem)
+                                       software_versions, source_problem)
 
 FORMAT = 0
 LEVEL_ALGORITHMS = {
@@ -212,14 +212,19 @@ class ZooSource:
     def describe(self, comp: Composition) -> str:
         return comp.name
 
-    def build_hint(self, comp: Composition) -> str:
-        return f"Build it with `imitate-data build {comp.name}` or load_dataset(..., build=True)."
+    def build_hint(self, plan: Plan) -> str:
+        comp, sizes = plan.composition, plan.sizes
+        damaged = [source_id(comp.task, level, sizes) for level in (comp.offline_level, "expert")
+                   if storage.exists(source_id(comp.task, level, sizes))
+                   and source_status(comp.task, level, sizes) is not None]
+        return f"Make it ready with {self.repair(comp, sizes, plan, damaged)}, or load_dataset(..., build=True)."
 
     def repair(self, comp: Composition, sizes: DatasetSizes, plan: Plan | None, damaged: list[str | None]) -> str:
         if damaged:
-            return (f"`imitate-data build {comp.name} --force{sizes_argument(sizes)}` (re-records the sources: "
-                    f"{', '.join(map(str, damaged))} is damaged or stale)")
-        return f"`imitate-data build {comp.name}{sizes_argument(sizes)}` (composes the splits and their caches again)"
+            return (f"{rebuild_hint(comp.name, sizes)} (re-records the sources: {', '.join(map(str, damaged))} is "
+                    "damaged or stale)")
+        return (f"`imitate-data build {comp.name}{sizes_argument(sizes)}` (records what is missing and composes the "
+                "splits and their caches again)")
 
     def listed(self, sizes: DatasetSizes, broken: list[str]) -> list[str]:
         lines = []
@@ -238,6 +243,9 @@ class ZooSource:
 
     def make_env(self, comp: Composition, metadata: dict, **kwargs) -> gym.Env:
         return gym.make(env_id(comp.task), **kwargs)
+
+    def expected_env(self, plan: Plan) -> str:
+        return env_id(plan.composition.task)
 
     def evaluation_note(self, comp: Composition, metadata: dict) -> str:
         return (f"Recorded by imitate-data in {env_id(comp.task)}, which make_env() gives; the papers used D4RL's "

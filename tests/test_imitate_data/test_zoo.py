@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import make_zoo
 from imitate_data import policies
 from imitate_data.files import sha256_file
 from imitate_data.zoo import ship as ship_module
@@ -124,3 +126,37 @@ def test_shipped_checkpoint_loads_matches_its_hash_and_acts(task, level, monkeyp
         if terminated or truncated:
             break
     assert entry["return_deterministic"]["episodes"] == 100
+
+
+class _RunsOnLoad:
+    """Unpickled by a full ``torch.load``, it would create ``marker``: a hostile zoo file."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+@pytest.mark.parametrize("content", ["pickle", "other tensors"])
+def test_a_zoo_file_that_is_not_an_actor_is_a_clear_error_and_runs_nothing(content, tmp_path, monkeypatch, capsys):
+    """Its zoo.json agrees (a zoo made by hand, or both files replaced): what it holds is still refused,
+    naming the file, and never with torch's advice to load it with weights_only=False."""
+    from imitate_data.cli import main as data_cli
+
+    zoo, marker = tmp_path / "zoo", tmp_path / "ran"
+    make_zoo(zoo)
+    path = zoo / "hopper" / "expert.pt"
+    torch.save(_RunsOnLoad(marker) if content == "pickle" else {"weights": torch.zeros(3)}, path)
+    manifest = json.loads((zoo / "zoo.json").read_text())
+    manifest["hopper"]["expert"]["sha256"] = sha256_file(path)
+    (zoo / "zoo.json").write_text(json.dumps(manifest))
+    monkeypatch.setenv("IMITATE_DATA_ZOO", str(zoo))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    with pytest.raises(ValueError, match=rf"{path} is not a zoo policy: .*IMITATE_DATA_ZOO") as caught:
+        policies.load_policy("hopper", "expert")
+    assert "weights_only" not in str(caught.value)
+    assert data_cli(["build", "hopper-random+expert", "--sizes", "offline_steps=100", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{path} is not a zoo policy" in err and "weights_only" not in err
+    assert not marker.exists()
