@@ -148,12 +148,17 @@ def holding(out: Path) -> Iterator[None]:
         yield
 
 
+def check_flags(resume: bool, overwrite: bool) -> None:
+    """``resume`` and ``overwrite`` ask for opposite things: one of them, or neither."""
+    if resume and overwrite:
+        raise CheckpointError("resume and overwrite contradict each other: pass --resume (resume=True) to continue "
+                              "the run in --out, or --overwrite (overwrite=True) to replace it.")
+
+
 def prepare_out(out: Path, resume: bool, overwrite: bool) -> None:
     """Make ``out`` (``holding``'s) ready for a run: without the temporary files of a killed
     write, and never holding an earlier run unless ``resume`` or ``overwrite`` says so (not both)."""
-    if resume and overwrite:
-        raise CheckpointError("resume and overwrite contradict each other: pass --resume (resume=True) to continue "
-                              f"the run in {out}, or --overwrite (overwrite=True) to replace it.")
+    check_flags(resume, overwrite)
     for pattern in STALE_PATTERNS:
         for stale in out.glob(pattern):
             if stale.is_file():

@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from agents import ALGORITHMS, train
+from agents.checkpoint import check_flags
 from agents.loop import PRECISIONS, resolve_precision
 from imitate_data import (DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset, machine_cores,
                           parse_arguments)
@@ -64,11 +65,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"imitate-train: precision auto -> {args.precision} (native bf16 matmuls on this CPU: "
               f"{'yes' if args.precision == 'bf16' else 'no'})")
     try:
+        options = options_of(args.options)  # the user's own mistakes, before minutes of building
+        check_flags(args.resume, args.overwrite)
         dataset = load_dataset(args.dataset, sizes=DatasetSizes.parse(args.sizes))
         out = args.out or Path("runs") / "agents" / f"{args.algorithm}-{dataset.name}-seed{args.seed}"
         history = train(args.algorithm, dataset, steps=args.steps, seed=args.seed, eval_every=args.eval_every,
                         eval_episodes=args.eval_episodes, out_dir=out, resume=args.resume, overwrite=args.overwrite,
-                        precision=args.precision, compile=args.compile, log=args.log, **options_of(args.options))
+                        precision=args.precision, compile=args.compile, log=args.log, **options)
     except (ValueError, DatasetError, FileNotFoundError, EnvironmentUnavailable, ImportError) as e:
         print(f"imitate-train: error: {e}", file=sys.stderr)
         return 2

@@ -523,6 +523,40 @@ class _PickleRunning:
         return os.system, (f"touch {self.marker}",)
 
 
+def test_a_second_run_into_a_held_out_is_refused_and_a_killed_run_s_lock_does_not_block(small_dataset, tmp_path,
+                                                                                         capsys):
+    """Two imitate-train into one --out: the second is refused while the first trains (with
+    --resume or --overwrite too) and the first goes on undisturbed; once the first is killed
+    (kill -9: its lock file stays), the folder is free again."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from agents.checkpoint import LOCK
+    from agents.cli import main as train_cli
+
+    out = tmp_path / "run"
+    args = ["bc", "--sizes", SIZES, "--eval-every", "10", "--eval-episodes", "1", "--set", "batch_size=16"]
+    first = subprocess.Popen([sys.executable, "-m", "agents.cli", *args, "--steps", "1000000", "--out", str(out)],
+                             stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])})
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "checkpoint.pt").exists():  # it holds the folder and has written a checkpoint
+            assert first.poll() is None and time.monotonic() < deadline, "the first run did not start"
+            time.sleep(0.1)
+        for extra in ([], ["--resume"], ["--overwrite"]):
+            assert train_cli([*args, "--steps", "10", "--out", str(out), *extra]) == 2
+            err = capsys.readouterr().err
+            assert f"{out} is in use by pid {first.pid} on " in err and "another --out" in err, err
+        assert first.poll() is None  # still training
+    finally:
+        first.send_signal(signal.SIGKILL)
+        first.wait()
+    assert (out / LOCK).exists()
+    assert train_cli([*args, "--steps", "10", "--out", str(out), "--overwrite"]) == 0
+
+
 @pytest.mark.parametrize("make", ["file", "unwritable"])
 def test_an_out_that_is_a_file_or_unwritable_is_refused_before_training(make, small_dataset, tmp_path, monkeypatch):
     import errno as errno_
@@ -637,6 +671,44 @@ def test_api_inputs_of_the_wrong_kind_are_clear_errors(call, message, fresh_root
     assert not fresh_root.exists() or not any(fresh_root.rglob("*"))  # nothing was written
 
 
+def _exit_code(main, argv: list[str]) -> int:
+    """``main(argv)``'s exit code, also where argparse itself exits (its errors raise SystemExit)."""
+    try:
+        return main(argv)
+    except SystemExit as e:
+        return e.code
+
+
+@pytest.mark.parametrize("command, argv, message", [
+    ("data", ["build", "hopper-random+expert", "--sizes", "offline_steps=3000,offline_steps=4000"],
+     "offline_steps is given twice (3000 and 4000)"),
+    ("data", ["build", "hopper-random+expert", "--source", "d4rl", "--file", "random=a.hdf5", "--file",
+              "random=b.hdf5", "--file", "expert=c.hdf5"], "random is given twice (a.hdf5 and b.hdf5)"),
+    ("data", ["build", "hopper-random+expert", "--jobs", "1", "--jobs", "2"], "--jobs: given twice (1, then 2)"),
+    ("data", ["export", "hopper-random+expert", "--format", "d4rl", "--format", "minari"], "--format: given twice"),
+    ("data", ["export", "hopper-random+expert", "--format", "d4rl", "--id", "mine/x"], "--id names Minari datasets"),
+    ("train", ["bc", "--set", "lr=1e-3", "--set", "lr=1e-4"], "lr is given twice (0.001 and '1e-4')"),
+    ("train", ["bc", "--steps", "10", "--steps=20"], "--steps: given twice (10, then 20)"),
+    ("train", ["bc", "--resume", "--overwrite", "--out", "OUT"], "resume and overwrite contradict each other"),
+    ("sweep", ["run", "--algorithms", "bc", "--steps", "10", "--steps", "20"], "--steps: given twice"),
+    ("sweep", ["run", "--algorithms", "bc", "--steps", "10", "--set", "lr=1", "--set", "lr=2"], "lr is given twice"),
+    ("sweep", ["status", "--precision", "bf16"], "--precision names the runs of --seeds and --steps"),
+])
+def test_options_that_contradict_themselves_are_errors(command, argv, message, fresh_root, tmp_path, capsys):
+    """A repeated key or option would be taken by its last value without a word (which one was
+    meant cannot be known); each is refused before anything is read or written."""
+    from agents.cli import main as train_cli
+    from agents.sweep import main as sweep_cli
+
+    if command == "sweep" and argv[0] == "run":
+        pytest.importorskip("ray")  # without it, run stops first at the missing extra
+    argv = [str(tmp_path / "out") if a == "OUT" else a for a in argv] + (["--sizes", SIZES] if command == "train" else [])
+    main = {"data": data_cli, "train": train_cli, "sweep": sweep_cli}[command]
+    assert _exit_code(main, argv) == 2
+    assert message in capsys.readouterr().err
+    assert not fresh_root.exists() or not any(fresh_root.rglob("*.hdf5"))
+
+
 # --- resources: read-only root, full disk, foreign actions, umask ----------------------------------
 
 def test_a_read_only_root_is_a_clear_error(fresh_root, monkeypatch):
@@ -660,6 +732,47 @@ def test_a_read_only_root_is_a_clear_error(fresh_root, monkeypatch):
             load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
     finally:
         fresh_root.chmod(0o755)
+
+
+def test_options_that_multiply_processes_are_bounded_by_the_cores(fresh_root, capsys):
+    from agents.cli import main as train_cli
+    from imitate_data import build_dataset, machine_cores
+
+    too_many = machine_cores() + 1
+    assert data_cli(["build", "hopper-random+expert", "--sizes", SIZES, "--jobs", "100000", "--quiet"]) == 2
+    assert f"jobs must be a whole number of processes from 1 to {machine_cores()}" in capsys.readouterr().err
+    with pytest.raises(ValueError, match=f"from 1 to {machine_cores()}.*not {too_many}"):
+        build_dataset("hopper-random+expert", sizes=SMALL, jobs=too_many)
+    assert not fresh_root.exists() or not any(fresh_root.rglob("*.hdf5"))  # nothing recorded, no process started
+    assert _exit_code(train_cli, ["bc", "--sizes", SIZES, "--threads", str(too_many)]) == 2
+    assert f"--threads must be in [1, {machine_cores()}]" in capsys.readouterr().err
+
+
+def test_an_update_that_asks_for_more_memory_than_there_is_names_the_options(small_dataset, monkeypatch, capsys):
+    """A batch size and width the ranges allow can still ask for more than the machine has: the
+    allocator's failure (a real one: 1 PiB) becomes an error naming the options and the memory asked."""
+    import torch
+
+    from agents import ALGORITHMS, train
+    from agents.cli import main as train_cli
+    from agents.loop import OutOfMemory
+
+    monkeypatch.setattr(ALGORITHMS["bc"], "update", lambda self, batch: torch.empty(1 << 50, dtype=torch.uint8))
+    with pytest.raises(OutOfMemory, match=r"bc: an update asked for 1.0 PiB at once, more than fits \(.* available "
+                                          r"here\).*batch_size=16, hidden=256"):
+        train("bc", small_dataset, **RUN)
+    assert train_cli(["bc", "--sizes", SIZES, "--steps", "5", "--set", "batch_size=16"]) == 2
+    err = capsys.readouterr().err
+    assert "imitate-train: error: bc: an update asked for 1.0 PiB" in err and "Traceback" not in err
+
+
+def test_a_cache_larger_than_the_memory_is_refused_before_it_is_made(copy_root, monkeypatch):
+    shutil.rmtree(_cache())
+    monkeypatch.setattr(storage, "available_memory", lambda: 1 << 10)
+    with pytest.raises(DatasetError, match=r"needs about [\d.]+ KiB for \d+ transitions, but 1.0 KiB are available.*"
+                                           r"--sizes offline_steps"):
+        load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+    assert not _cache().exists()
 
 
 def test_a_build_without_the_disk_it_needs_stops_before_recording(fresh_root, monkeypatch):

@@ -56,3 +56,56 @@ def test_a_staging_folder_is_renamed_into_place_or_removed(tmp_path):
             raise OSError("disk full")
     assert (final / "data").is_dir() and [p.name for p in tmp_path.iterdir()] == ["offline-v0"]
     assert os.listdir(final) == ["data"]
+
+
+HOLD = """
+import sys, time
+from pathlib import Path
+from imitate_data.files import file_lock
+with file_lock(Path(sys.argv[1]), busy="wait"):
+    print("held", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_lock_held_elsewhere_refuses_at_once_and_a_dead_holder_s_lock_is_taken(tmp_path):
+    """The run folders' lock (``busy`` given): refused while a live process holds it, naming that
+    process; taken at once once the holder is killed (its file stays: the kernel drops the lock)."""
+    import signal
+    import subprocess
+    import sys
+    import threading
+
+    from imitate_data import FolderInUse
+    from imitate_data.files import file_lock
+
+    lock = tmp_path / "run" / ".lock"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(lock)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        with pytest.raises(FolderInUse, match=rf"{lock.parent} is in use by pid {holder.pid} on .* since .*: "
+                                              "come back later"):
+            with file_lock(lock, busy="come back later"):
+                pass
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    assert lock.exists()
+    with file_lock(lock, busy="come back later"):
+        with file_lock(lock, busy="come back later"):  # the thread that holds it passes through
+            refused = []
+            other = threading.Thread(target=lambda: refused.append(_refused(lock)))
+            other.start()
+            other.join()
+            assert refused == [True]  # another thread of the same process does not
+
+
+def _refused(lock) -> bool:
+    from imitate_data import FolderInUse
+    from imitate_data.files import file_lock
+
+    try:
+        with file_lock(lock, busy="busy"):
+            return False
+    except FolderInUse:
+        return True
