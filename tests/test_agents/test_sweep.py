@@ -18,8 +18,9 @@ import imitate_data
 from agents import ALGORITHMS
 from agents.loop import EVAL_SEED_BASE
 from agents.checkpoint import CheckpointError
-from agents.sweep import (FINAL_SEED_BASE, Run, execute, final_evaluation, main, plan, restore, run_sweep,
-                          trained_state, unfinished, write_json)
+from agents.sweep import (FINAL_SEED_BASE, Run, execute, final_evaluation, main, plan, restore, run_in_process,
+                          run_sweep, trained_state, unfinished, write_json)
+from agents.table import ResultError
 from agents.table import paper_scores
 from helpers import SMALL
 from imitate_data import list_datasets
@@ -223,8 +224,9 @@ def test_a_run_whose_twin_has_a_result_or_runs_first_is_not_trained(tmp_path, ca
 
     medium = by["ivlearn", "hopper-medium+expert"]
     score = {"episodes": 50, "normalized_score": 1.0, "d4rl_normalized_score": 1.0}
-    write_json(medium.spec() | {"config": medium.config(), "final_evaluation": score, "wall_time_s": 1.0},
-               medium.result_path)
+    row = {"step": 100, "normalized_score": 1.0, "d4rl_normalized_score": 1.0}
+    write_json(medium.spec() | {"config": medium.config(), "final_evaluation": score, "last_evaluation": row,
+                                "evaluations": [row], "wall_time_s": 1.0}, medium.result_path)
     todo, twinned = unfinished(runs)
     assert by["ivlearn", "hopper-random+expert"] not in todo
     assert twinned == [(by["ivlearn", d], medium) for d in hopper if d != medium.dataset]
@@ -238,3 +240,70 @@ def test_a_run_whose_twin_has_a_result_or_runs_first_is_not_trained(tmp_path, ca
     assert [line.split()[0] for line in lines[:-1]] == ["twin", "done", "twin", "missing"]
     assert lines[0].endswith("hopper-medium+expert's run stands for it")
     assert lines[-1] == "1 done, 2 twin, 0 running, 1 missing"
+
+
+def copied(whole, tmp_path) -> list[Run]:
+    """The whole sweep's runs, their folders and results copied under ``tmp_path`` (to damage)."""
+    root, runs = whole
+    shutil.copytree(root / "runs", tmp_path / "runs")
+    shutil.copytree(root / "results", tmp_path / "results")
+    return [dataclasses.replace(run, runs_root=tmp_path / "runs", results_root=tmp_path / "results") for run in runs]
+
+
+def test_a_damaged_result_is_unfinished_named_by_status_and_moved_aside_before_its_rerun(whole, tmp_path, capsys):
+    runs = copied(whole, tmp_path)
+    victim = runs[0]
+    good = victim.result_path.read_text()
+    victim.result_path.write_text(good[: len(good) // 2])  # truncated by hand
+    assert main(["status", "--results", str(tmp_path / "results"), "--runs", str(tmp_path / "runs"),
+                 "--algorithms", "bc", "bc-all", "--datasets", "hopper-random+expert", "--sizes", SIZES,
+                 "--seeds", "0", "--steps", str(STEPS)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("damaged  bc ") and f"{victim.result_path}: it cannot be read as JSON" in lines[0]
+    assert lines[1].startswith("done     bc-all ") and lines[-1] == "1 done, 1 damaged, 0 running, 0 missing"
+    assert unfinished(runs)[0] == [victim]
+    assert run_in_process(runs) == [victim]  # resumes from its last checkpoint: no step is trained again
+    assert (victim.result_path.parent / f"{victim.result_path.name}.damaged").read_text() == good[: len(good) // 2]
+    rerun, before = json.loads(victim.result_path.read_text()), json.loads(good)
+    assert {k: v for k, v in rerun.items() if k not in VOLATILE} == {k: v for k, v in before.items() if k not in VOLATILE}
+    assert "moved aside to seed0-600.json.damaged" in capsys.readouterr().out
+
+
+def test_a_run_whose_scores_are_not_finite_writes_no_result(whole, tmp_path, monkeypatch):
+    import numpy as np
+
+    import agents.sweep as sweep
+
+    runs = copied(whole, tmp_path)
+    victim = runs[0]
+    victim.result_path.unlink()
+    (victim.run_dir / "final.json").unlink()
+    monkeypatch.setattr(sweep, "final_evaluation", lambda *args, **kwargs: np.full(victim.final_episodes, np.nan))
+    with pytest.raises(ResultError, match=re.escape(victim.label) + r": its result is not written.*final_evaluation "
+                                                                      r"are \[nan"):
+        run_in_process(runs)
+    assert not victim.result_path.exists()
+
+
+@pytest.mark.parametrize("address, init, message", [
+    ("auto", "no cluster", "--address auto joins a Ray cluster started on this machine, and none runs here: start one "
+                           "with `RAY_worker_niceness=0 ray start --head`"),
+    ("ray://192.0.2.1:10001", "no answer", "no Ray cluster answered at --address ray://192.0.2.1:10001 within 1 s "
+                                           "(--connect-timeout)"),
+])
+def test_an_address_without_a_cluster_is_one_clear_line(address, init, message, tmp_path, monkeypatch, capsys):
+    """Ray's own ConnectionError (what ray.init raises with no cluster running), and an address
+    that never answers (Ray waits half a minute and more): one line, the second after --connect-timeout."""
+    def no_cluster(**kwargs):
+        raise ConnectionError("Could not find any running Ray instance. Please specify the one to connect to by "
+                              "setting `--address` flag or `RAY_ADDRESS` environment variable.")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", no_cluster if init == "no cluster" else lambda **kwargs: time.sleep(5))
+    start = time.perf_counter()
+    assert main(["run", "--address", address, "--connect-timeout", "1", "--algorithms", "bc", "--datasets",
+                 "hopper-random+expert", "--sizes", SIZES, "--seeds", "0", "--steps", "10",
+                 "--results", str(tmp_path / "results"), "--runs", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert time.perf_counter() - start < 4

@@ -6,8 +6,8 @@ import re
 
 import pytest
 
-from agents.table import (budget, critic_divergence, disagrees, markdown, read_findings, read_notes, still_rising,
-                          write_table)
+from agents.table import (ResultError, budget, critic_divergence, disagrees, load_results, markdown, read_findings,
+                          read_notes, stem_of, still_rising, write_table)
 
 
 def result(seed: int, curve: list[float], wall: float = 3600.0, resumed: int | None = None,
@@ -223,12 +223,20 @@ def test_the_extension_table_holds_the_cells_the_rule_sends_there():
     assert "6 (3 runs)" not in md and "12 (6 runs)" in md
 
 
-def test_the_table_defaults_to_the_step_count_most_runs_have_and_its_own_findings(tmp_path):
-    runs = tmp_path / "results" / "runs"
-    for k, run in enumerate([result(s, [10, 20, 30 + s]) for s in range(3)] + [result(0, [10, 20, 30, 40, 50])]):
-        path = runs / run["algorithm"] / run["dataset"] / f"run{k}.json"
+def write_results(runs, results: list[dict]) -> list:
+    """Each result where a sweep writes it (``<runs>/<algorithm>/<dataset>/<stem>.json``); their paths."""
+    paths = []
+    for run in results:
+        path = runs / run["algorithm"] / run["dataset"] / f"{stem_of(run['seed'], run['steps'], run['precision'], run['compile'])}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(run))
+        paths.append(path)
+    return paths
+
+
+def test_the_table_defaults_to_the_step_count_most_runs_have_and_its_own_findings(tmp_path):
+    runs = tmp_path / "results" / "runs"
+    write_results(runs, [result(s, [10, 20, 30 + s]) for s in range(3)] + [result(0, [10, 20, 30, 40, 50])])
     (tmp_path / "results" / "table1_findings.md").write_text("## recoil/hopper-random+expert\nChecked at 30k.\n")
     md, _ = write_table(runs, tmp_path / "results" / "table1")
     assert md.read_text().startswith("# Results at 30000 gradient steps")
@@ -236,3 +244,38 @@ def test_the_table_defaults_to_the_step_count_most_runs_have_and_its_own_finding
     md, _ = write_table(runs, tmp_path / "results" / "table1-50k", steps=50_000)
     assert "Checked at 30k." not in md.read_text()
     assert "Not checked yet." in md.read_text()  # 50.0 against the paper's 95.04 ± 4.48
+
+
+DAMAGES = {
+    "truncated": lambda text, run: text[: len(text) // 2],
+    "not an object": lambda text, run: "[]",
+    "NaN scores": lambda text, run: json.dumps({**run, "final_evaluation": {**run["final_evaluation"],
+                                                                             "normalized_score": float("nan")}}),
+    "a score that is text": lambda text, run: json.dumps({**run, "evaluations": [{**run["evaluations"][0],
+                                                                                  "d4rl_normalized_score": "high"}]}),
+    "no evaluations": lambda text, run: json.dumps({k: v for k, v in run.items() if k != "evaluations"}),
+    "another seed's": lambda text, run: json.dumps({**run, "seed": 7}),
+    "another dataset's": lambda text, run: json.dumps({**run, "dataset": "walker2d-random+expert"}),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(DAMAGES))
+def test_a_damaged_result_is_named_and_left_out_of_the_table_never_counted(damage, tmp_path, capsys):
+    """One checked reader (``read_result``): schema, finite scores, the run its path names. The
+    table names the file and leaves it out (its cell says missing); ``imitate-sweep table`` says
+    so on stderr and exits 1, and never prints ``nan``."""
+    from agents.sweep import main
+
+    runs = tmp_path / "results" / "runs"
+    group = [result(s, [10, 20, 30 + s], algorithm="rce", dataset="hopper-medium+expert") for s in range(3)]
+    paths = write_results(runs, group)
+    paths[1].write_text(DAMAGES[damage](paths[1].read_text(), group[1]))
+    with pytest.raises(ResultError, match=re.escape(str(paths[1]))):
+        load_results(runs)
+    damaged = []
+    assert [r["seed"] for r in load_results(runs, damaged)] == [0, 2] and damaged[0].startswith(f"{paths[1]}: ")
+    assert main(["table", "--results", str(runs), "--out", str(tmp_path / "table1"), "--datasets",
+                 "hopper-medium+expert", "--algorithms", "rce (bf16, compiled)"]) == 1
+    out, err = capsys.readouterr()
+    assert f"left out of the table as unfinished: {paths[1]}: " in err and "imitate-sweep run" in err
+    assert "| hopper-medium+expert | 31.0 ± 1.0 (n=2) [" in out and "nan" not in out  # seeds 0 and 2
