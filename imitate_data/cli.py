@@ -33,8 +33,6 @@ def cmd_list(args: argparse.Namespace) -> int:
             print(line)
     for line in broken:
         print(f"imitate-data: broken: {line}", file=sys.stderr)
-    if broken:
-        print("imitate-data: `imitate-data verify NAME` says how to repair each.", file=sys.stderr)
     return 1 if broken else 0
 
 

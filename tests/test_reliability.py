@@ -168,6 +168,30 @@ def test_every_export_format_from_every_source_kind(kind, copy_root, tmp_path, m
         assert verify_minari_dataset(sid) == []
 
 
+def test_a_minari_export_copies_every_episode_and_refuses_a_damaged_one(copy_root, small_dataset, tmp_path):
+    """Episodes are copied whole (arrays, infos, attributes; ids renumbered), each checked against
+    its sha256 first: damaged data is refused, not exported under a new digest."""
+    ids = export_minari(small_dataset, prefix="mine/copy", root=tmp_path / "exported")
+    for split, sid in small_dataset.minari_ids.items():
+        exported = ids[list(small_dataset.minari_ids).index(split)]
+        with storage.episode_groups(sid) as mine, storage.episode_groups(exported, tmp_path / "exported") as theirs:
+            assert len(mine) == len(theirs)
+            for i in range(len(mine)):
+                assert theirs[i].attrs["id"] == i and "infos" in theirs[i]
+                for key in ("source", "seed", "sha256", "total_steps"):
+                    assert theirs[i].attrs[key] == mine[i].attrs[key]
+                for key, array in storage.read_episode(mine[i]).items():
+                    np.testing.assert_array_equal(storage.read_episode(theirs[i])[key], array)
+        assert (storage.read_metadata(exported, tmp_path / "exported")["content_sha256"]
+                == storage.read_metadata(sid)["content_sha256"])
+    with h5py.File(storage.dataset_path(source_id("hopper", "random", SMALL)) / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_3/actions"][0] += 0.5
+    with pytest.raises(DatasetError, match=r"episode \d+ does not match its sha256.*is not copied.*`imitate-data "
+                                           r"verify hopper-random\+expert --sizes"):
+        export_minari(small_dataset, prefix="mine/damaged", root=tmp_path / "exported")
+    assert not list((tmp_path / "exported" / "mine").glob("damaged/**/*.hdf5"))  # nothing written, not even staged
+
+
 # --- names that become paths -----------------------------------------------------------------------
 
 @pytest.mark.parametrize("field, value", [("seed", "/../../../x"), ("seed", 1.5), ("seed", None), ("seed", True),
@@ -368,6 +392,7 @@ def test_one_corrupt_metadata_json_does_not_stop_list_or_info(garbage, copy_root
     assert len(lines) == 12 and sum("broken" in line for line in lines) == 3  # the hopper compositions
     assert all("not built" in line for line in lines if not line.startswith("hopper"))
     assert str(path) in err
+    assert "Repair with: `imitate-data build hopper-random+expert --force" in follow(err, capsys)  # its verify
     assert data_cli(["info", "hopper-random+expert", "--sizes", SIZES]) == 2
     assert str(path) in capsys.readouterr().err
     assert data_cli(["info", "walker2d-random+expert", "--sizes", SIZES]) == 0

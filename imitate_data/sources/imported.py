@@ -371,7 +371,9 @@ class ImportedSource:
             try:
                 ready = not self.status(plan)
             except (DatasetError, ValueError) as e:
-                broken.append(f"{plan.composition.name} --source {self.name}: {e}")
+                name = plan.composition.name
+                broken.append(f"{name} --source {self.name}: {e} (`imitate-data verify {name} --source {self.name}"
+                              f"{sizes_argument(plan.sizes)}` names its repair)")
                 ready = None
             state = "ready" if ready else "incomplete" if ready is not None else "broken (below)"
             lines.append(f"{plan.composition.name:32s} {state}  --source {self.name}  ({plan.namespace})")

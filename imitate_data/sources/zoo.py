@@ -232,7 +232,7 @@ class ZooSource:
             try:
                 problems = status(parse_name(name), sizes)
             except (DatasetError, ValueError) as e:
-                broken.append(f"{name}: {e}")
+                broken.append(f"{name}: {e} (`imitate-data verify {name}{sizes_argument(sizes)}` names its repair)")
                 lines.append(f"{name:32s} broken (below)")
                 continue
             lines.append(f"{name:32s} {'ready' if not problems else 'not built'}")
