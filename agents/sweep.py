@@ -79,9 +79,15 @@ class Run:
     def from_folder(cls, run_dir: Path) -> Run:
         """The run whose folder (``run_dir``) holds its spec (``run.json``): its runs root is
         three levels up, ``<runs_root>/<algorithm>/<dataset_key>/<stem>``."""
-        spec = json.loads((Path(run_dir) / "run.json").read_text())
-        sizes = spec.pop("sizes")  # None: the protocol's sizes
-        return cls(**spec, sizes=DatasetSizes(**sizes) if sizes else DatasetSizes(), runs_root=Path(run_dir).parents[2])
+        path = Path(run_dir) / "run.json"
+        try:
+            spec = json.loads(path.read_text())
+            sizes = spec.pop("sizes")  # None: the protocol's sizes
+            return cls(**spec, sizes=DatasetSizes(**sizes) if sizes else DatasetSizes(),
+                       runs_root=Path(run_dir).parents[2])
+        except (OSError, UnicodeDecodeError, ValueError, TypeError, KeyError, AttributeError) as e:
+            raise ValueError(f"{path} does not hold a run's spec ({type(e).__name__}: {e}): the run folder is "
+                             "damaged, or not a sweep run's.") from None
 
     @property
     def dataset_key(self) -> str:
