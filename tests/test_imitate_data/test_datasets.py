@@ -142,7 +142,8 @@ def test_a_split_copied_without_its_sources_names_them_and_the_fix(small_dataset
     sources = [source_id("hopper", level, SMALL) for level in ("random", "expert")]
     assert storage.missing_sources(offline) == sources
     assert storage.missing_sources(small_dataset.minari_ids["expert"]) == []  # it holds its own episodes
-    fix = r"Copy the source folders too .*`imitate-data export hopper-random\+expert --format minari`"
+    fix = (r"Copy the source folders too .*`imitate-data export hopper-random\+expert --sizes "
+           + ",".join(f"{k}={v}" for k, v in SMALL.__dict__.items()) + " --format minari`")
     with pytest.raises(DatasetError, match=f"{offline} links to the episodes of {sources[0]}, {sources[1]}, which are "
                                            f"not in the Minari root .*{fix}"):
         load_dataset("hopper-random+expert", sizes=SMALL, build=False)
