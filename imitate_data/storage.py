@@ -259,16 +259,19 @@ def write_minari_dataset(dataset_id: str, env: EnvLike, metadata: dict,
 
 def copy_episodes(dataset_id: str, f: h5py.File) -> tuple[list[str], int]:
     """Every episode of ``dataset_id`` (through its links) copied into ``f`` as ``episode_<i>``,
-    each checked against its sha256 first, so that damaged data is refused rather than given a
-    new digest; returns (digests, steps). HDF5 copies each group in one call (datasets,
-    ``infos`` and attributes): an export of a million transitions costs a few seconds, not the
-    minutes of reading every array into Python and writing it back."""
+    each checked against its sha256 first (read as ``flatten`` reads it), so that damaged data is
+    refused rather than given a new digest; returns (digests, steps). HDF5 copies each group in one
+    call (datasets, ``infos`` and attributes), about four times faster than reading every array
+    into Python and writing it back."""
     metadata = read_metadata(dataset_id)
     digests, steps = [], 0
     with episode_groups(dataset_id) as groups:
         for i in range(len(groups)):
             arrays, attrs = groups.read(i)
             digest = episode_digest(*(arrays[key] for key in EPISODE_KEYS))
+            if digest != attrs["sha256"]:
+                arrays, attrs = groups.read(i, direct=False)
+                digest = episode_digest(*(arrays[key] for key in EPISODE_KEYS))
             steps += len(arrays["rewards"])
             del arrays  # views of the memory maps, which close with the files
             if digest != attrs["sha256"]:
