@@ -773,7 +773,8 @@ def test_options_that_multiply_processes_are_bounded_by_the_cores(fresh_root, ca
     assert f"--threads must be in [1, {machine_cores()}]" in capsys.readouterr().err
 
 
-def test_an_update_that_asks_for_more_memory_than_there_is_names_the_options(small_dataset, monkeypatch, capsys):
+def test_an_update_that_asks_for_more_memory_than_there_is_names_the_options(small_dataset, monkeypatch, tmp_path,
+                                                                             capsys):
     """A batch size and width the ranges allow can still ask for more than the machine has: the
     allocator's failure (a real one: 1 PiB) becomes an error naming the options and the memory asked."""
     import torch
@@ -786,7 +787,7 @@ def test_an_update_that_asks_for_more_memory_than_there_is_names_the_options(sma
     with pytest.raises(OutOfMemory, match=r"bc: an update asked for 1.0 PiB at once, more than fits \(.* available "
                                           r"here\).*batch_size=16, hidden=256"):
         train("bc", small_dataset, **RUN)
-    assert train_cli(["bc", "--sizes", SIZES, "--steps", "5", "--set", "batch_size=16"]) == 2
+    assert train_cli(["bc", "--sizes", SIZES, "--steps", "5", "--set", "batch_size=16", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "imitate-train: error: bc: an update asked for 1.0 PiB" in err and "Traceback" not in err
 

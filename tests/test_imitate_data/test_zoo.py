@@ -89,9 +89,10 @@ def test_ship_picks_expert_and_medium_and_hashes_them(tmp_path, monkeypatch):
     monkeypatch.setenv("IMITATE_DATA_ZOO", str(zoo))
     policy = policies.load_policy("hopper", "expert", deterministic=True)
     assert policy(np.zeros(11), np.random.default_rng(0)).shape == (3,)
-    # A replaced or corrupted checkpoint is refused, with the way to restore it.
+    # A replaced or corrupted checkpoint is refused, with the way to restore it (git only for the shipped zoo).
     (zoo / "hopper" / "expert.pt").write_bytes((zoo / "hopper" / "medium.pt").read_bytes())
-    with pytest.raises(ValueError, match="does not match zoo.json.*git checkout"):
+    with pytest.raises(ValueError, match=r"does not match zoo.json.*Replace it \(and its sha256 in zoo.json\).*"
+                                         "unset IMITATE_DATA_ZOO"):
         policies.load_policy("hopper", "expert")
 
 
