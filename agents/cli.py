@@ -9,9 +9,11 @@ from pathlib import Path
 import torch
 
 from agents import ALGORITHMS, train
+from agents.checkpoint import check_flags
 from agents.loop import PRECISIONS, resolve_precision
 from agents.table import PROTOCOL_STEPS, cell_comparison
-from imitate_data import DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset
+from imitate_data import (DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset, machine_cores,
+                          parse_arguments)
 
 
 # The committed Table 1 results of a clone of the repository (absent from an installed wheel).
@@ -19,12 +21,15 @@ TABLE1_RESULTS = Path(__file__).resolve().parents[1] / "results" / "runs"
 
 
 def options_of(items: list[str]) -> dict:
-    """``--set KEY=VALUE`` items -> options (Python literals, else plain strings)."""
+    """``--set KEY=VALUE`` items -> options (Python literals, else plain strings); a key given
+    twice is an error (which value was meant cannot be known)."""
     options = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"--set {item!r}: use KEY=VALUE")
+        if key in options:
+            raise ValueError(f"--set: {key} is given twice ({options[key]!r} and {value!r}); give each option once.")
         try:
             options[key] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
@@ -58,20 +63,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes", default=None, help="a non-canonical dataset variant (see imitate-data)")
     parser.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
                         help="algorithm option, e.g. --set beta=0.5 --set divergence=reverse_kl")
-    args = parser.parse_args(argv)
-    if not 1 <= args.threads <= 1024:
-        parser.error(f"--threads must be in [1, 1024], got {args.threads}")
+    args = parse_arguments(parser, argv)
+    if not 1 <= args.threads <= machine_cores():  # more threads than cores only take turns on them
+        parser.error(f"--threads must be in [1, {machine_cores()}] (the cores this process may use), got {args.threads}")
+    if not 1 <= args.jobs <= machine_cores():  # each recording process wants a core of its own
+        parser.error(f"--jobs must be in [1, {machine_cores()}] (the cores this process may use), got {args.jobs}")
     torch.set_num_threads(args.threads)
     if args.precision == "auto":
         args.precision = resolve_precision("auto")
         print(f"imitate-train: precision auto -> {args.precision} (native bf16 matmuls on this CPU: "
               f"{'yes' if args.precision == 'bf16' else 'no'})")
     try:
+        options = options_of(args.options)  # the user's own mistakes, before minutes of building
+        check_flags(args.resume, args.overwrite)
         dataset = load_dataset(args.dataset, sizes=DatasetSizes.parse(args.sizes), jobs=args.jobs)
         out = args.out or Path("runs") / "agents" / f"{args.algorithm}-{dataset.name}-seed{args.seed}"
         history = train(args.algorithm, dataset, steps=args.steps, seed=args.seed, eval_every=args.eval_every,
                         eval_episodes=args.eval_episodes, out_dir=out, resume=args.resume, overwrite=args.overwrite,
-                        precision=args.precision, compile=args.compile, log=args.log, **options_of(args.options))
+                        precision=args.precision, compile=args.compile, log=args.log, **options)
     except (ValueError, DatasetError, FileNotFoundError, EnvironmentUnavailable, ImportError) as e:
         print(f"imitate-train: error: {e}", file=sys.stderr)
         return 2

@@ -95,6 +95,41 @@ def test_a_minari_input_naming_code_is_refused_at_import(fresh_root, tmp_path):
     assert not marker.exists()
 
 
+CRAFTED_SPECS = {
+    "unknown environment": EnvSpec(id="Evil-v0", entry_point="gymnasium.envs.mujoco.hopper_v5:HopperEnv"),
+    "xml_file": EnvSpec(id="Hopper-v5", entry_point="gymnasium.envs.mujoco.hopper_v5:HopperEnv",
+                        kwargs={"xml_file": "/etc/passwd"}),
+    "another task's environment": gym.spec("Walker2d-v5"),
+}
+
+
+@pytest.mark.parametrize("attack", sorted(CRAFTED_SPECS))
+def test_a_crafted_minari_env_spec_is_refused_at_import(attack, fresh_root):
+    """Reference scores recorded, so the import itself makes no environment: the spec is checked
+    as the data enters, not at the first evaluation."""
+    tiny_minari_sources(spec=CRAFTED_SPECS[attack])
+    with pytest.raises(EnvironmentRefused, match=r"mujoco/hopper/(expert|simple)-v0: "):
+        load_dataset("hopper-random+expert", source="minari", sizes=SMALL, progress=False)
+    assert not list(fresh_root.glob("imitate-minari*/**/metadata.json"))
+
+
+@pytest.mark.parametrize("attack", sorted(CRAFTED_SPECS))
+def test_verify_refuses_a_crafted_env_spec_of_an_import(attack, fresh_root, capsys):
+    """An import whose recorded spec was changed afterwards, its metadata checksum taken again."""
+    tiny_minari_sources()
+    ds = load_dataset("hopper-random+expert", source="minari", sizes=SMALL, progress=False)
+    path = storage.dataset_path(ds.minari_ids["offline"]) / "data" / "metadata.json"
+    meta = json.loads(path.read_text())
+    meta["env_spec"] = CRAFTED_SPECS[attack].to_json()
+    meta["metadata_sha256"] = storage.metadata_digest(meta)
+    path.write_text(json.dumps(meta))
+    problems = verify("hopper-random+expert", SMALL, progress=False, source="minari")
+    assert any(p.startswith(f"{ds.minari_ids['offline']}: ") and "environment" in p for p in problems), problems
+    assert data_cli(["verify", "hopper-random+expert", "--source", "minari", "--sizes", SIZES, "--quiet"]) == 1
+    follow(capsys.readouterr().out.split("Repair with: ")[1], capsys)  # the split is composed again
+    assert verify("hopper-random+expert", SMALL, progress=False, source="minari") == []
+
+
 def test_a_malformed_env_spec_is_a_clear_error():
     with pytest.raises(EnvironmentRefused, match="imitate-x/offline-v0: the recorded env_spec cannot be read"):
         make_dataset_env({"dataset_id": "imitate-x/offline-v0", "env_spec": "{not json"})
@@ -131,6 +166,30 @@ def test_every_export_format_from_every_source_kind(kind, copy_root, tmp_path, m
         assert exported.total_steps == len(split)
         assert exported.storage.metadata["ref_max_score"] == ds.ref_max_score
         assert verify_minari_dataset(sid) == []
+
+
+def test_a_minari_export_copies_every_episode_and_refuses_a_damaged_one(copy_root, small_dataset, tmp_path):
+    """Episodes are copied whole (arrays, infos, attributes; ids renumbered), each checked against
+    its sha256 first: damaged data is refused, not exported under a new digest."""
+    ids = export_minari(small_dataset, prefix="mine/copy", root=tmp_path / "exported")
+    for split, sid in small_dataset.minari_ids.items():
+        exported = ids[list(small_dataset.minari_ids).index(split)]
+        with storage.episode_groups(sid) as mine, storage.episode_groups(exported, tmp_path / "exported") as theirs:
+            assert len(mine) == len(theirs)
+            for i in range(len(mine)):
+                assert theirs[i].attrs["id"] == i and "infos" in theirs[i]
+                for key in ("source", "seed", "sha256", "total_steps"):
+                    assert theirs[i].attrs[key] == mine[i].attrs[key]
+                for key, array in storage.read_episode(mine[i]).items():
+                    np.testing.assert_array_equal(storage.read_episode(theirs[i])[key], array)
+        assert (storage.read_metadata(exported, tmp_path / "exported")["content_sha256"]
+                == storage.read_metadata(sid)["content_sha256"])
+    with h5py.File(storage.dataset_path(source_id("hopper", "random", SMALL)) / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_3/actions"][0] += 0.5
+    with pytest.raises(DatasetError, match=r"episode \d+ does not match its sha256.*is not copied.*`imitate-data "
+                                           r"verify hopper-random\+expert --sizes"):
+        export_minari(small_dataset, prefix="mine/damaged", root=tmp_path / "exported")
+    assert not list((tmp_path / "exported" / "mine").glob("damaged/**/*.hdf5"))  # nothing written, not even staged
 
 
 # --- names that become paths -----------------------------------------------------------------------
@@ -333,6 +392,7 @@ def test_one_corrupt_metadata_json_does_not_stop_list_or_info(garbage, copy_root
     assert len(lines) == 12 and sum("broken" in line for line in lines) == 3  # the hopper compositions
     assert all("not built" in line for line in lines if not line.startswith("hopper"))
     assert str(path) in err
+    assert "Repair with: `imitate-data build hopper-random+expert --force" in follow(err, capsys)  # its verify
     assert data_cli(["info", "hopper-random+expert", "--sizes", SIZES]) == 2
     assert str(path) in capsys.readouterr().err
     assert data_cli(["info", "walker2d-random+expert", "--sizes", SIZES]) == 0
@@ -438,19 +498,88 @@ def test_interrupted_writes_leave_no_temporary_files_after_the_next_start(run_di
     assert not any(path.exists() for path in stale)
 
 
-def test_a_checkpoint_of_an_older_version_still_resumes(run_dir, small_dataset):
+@pytest.mark.parametrize("removed", [("sha256", "dataset", "format"), ("dataset",), ("name",),
+                                     ("dataset/content_sha256",), ("dataset/sizes",)])
+def test_a_checkpoint_without_its_identity_is_refused(removed, run_dir, small_dataset):
+    """Fields removed (and the sha256 taken again, as an editor would): nothing says what it was
+    trained on any more, so it is refused, never resumed with a warning on other data."""
     import torch
 
     from agents import train
+    from agents.checkpoint import CheckpointError, state_digest
 
     out, _ = run_dir
     state = torch.load(out / "checkpoint.pt", weights_only=True)
-    for key in ("sha256", "dataset", "format"):
-        del state[key]
+    for key in removed:
+        parent, _, child = key.partition("/")
+        del (state[parent] if child else state)[child or parent]
+    if "sha256" in state:
+        state["sha256"] = state_digest(state)
     torch.save(state, out / "checkpoint.pt")
-    with pytest.warns(UserWarning, match="written before checkpoints carried a hash"):
-        history = train("bc", small_dataset, out_dir=out, resume=True, **RUN)
-    assert history[-1]["step"] == 20
+    other = dataclasses.replace(small_dataset, name="hopper-medium+expert",
+                                metadata={**small_dataset.metadata, "content_sha256": "0" * 64})
+    with pytest.raises(CheckpointError, match=rf"{out / 'checkpoint.pt'} (lacks|records its dataset).*not resumed"
+                                              r".*--overwrite"):
+        train("bc", other, out_dir=out, resume=True, **RUN)
+
+
+def test_a_checkpoint_holding_a_pickle_is_refused_without_torch_s_advice(run_dir, small_dataset, tmp_path):
+    import torch
+
+    from agents import train
+    from agents.checkpoint import CheckpointError
+
+    out, _ = run_dir
+    marker = tmp_path / "ran"
+    torch.save({"algorithm": _PickleRunning(marker)}, out / "checkpoint.pt")  # a valid zip; its pickle runs a command
+    with pytest.raises(CheckpointError) as caught:
+        train("bc", small_dataset, out_dir=out, resume=True, **RUN)
+    assert str(out / "checkpoint.pt") in str(caught.value) and "nothing in it was run" in str(caught.value)
+    assert "weights_only" not in str(caught.value) and not marker.exists()
+
+
+class _PickleRunning:
+    """Unpickled by a full ``torch.load``, it would create ``marker``: what a hostile file does."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_a_second_run_into_a_held_out_is_refused_and_a_killed_run_s_lock_does_not_block(small_dataset, tmp_path,
+                                                                                         capsys):
+    """Two imitate-train into one --out: the second is refused while the first trains (with
+    --resume or --overwrite too) and the first goes on undisturbed; once the first is killed
+    (kill -9: its lock file stays), the folder is free again."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from agents.checkpoint import LOCK
+    from agents.cli import main as train_cli
+
+    out = tmp_path / "run"
+    args = ["bc", "--sizes", SIZES, "--eval-every", "10", "--eval-episodes", "1", "--set", "batch_size=16"]
+    first = subprocess.Popen([sys.executable, "-m", "agents.cli", *args, "--steps", "1000000", "--out", str(out)],
+                             stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])})
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "checkpoint.pt").exists():  # it holds the folder and has written a checkpoint
+            assert first.poll() is None and time.monotonic() < deadline, "the first run did not start"
+            time.sleep(0.1)
+        for extra in ([], ["--resume"], ["--overwrite"]):
+            assert train_cli([*args, "--steps", "10", "--out", str(out), *extra]) == 2
+            err = capsys.readouterr().err
+            assert f"{out} is in use by pid {first.pid} on " in err and "another --out" in err, err
+        assert first.poll() is None  # still training
+    finally:
+        first.send_signal(signal.SIGKILL)
+        first.wait()
+    assert (out / LOCK).exists()
+    assert train_cli([*args, "--steps", "10", "--out", str(out), "--overwrite"]) == 0
 
 
 @pytest.mark.parametrize("make", ["file", "unwritable"])
@@ -567,6 +696,44 @@ def test_api_inputs_of_the_wrong_kind_are_clear_errors(call, message, fresh_root
     assert not fresh_root.exists() or not any(fresh_root.rglob("*"))  # nothing was written
 
 
+def _exit_code(main, argv: list[str]) -> int:
+    """``main(argv)``'s exit code, also where argparse itself exits (its errors raise SystemExit)."""
+    try:
+        return main(argv)
+    except SystemExit as e:
+        return e.code
+
+
+@pytest.mark.parametrize("command, argv, message", [
+    ("data", ["build", "hopper-random+expert", "--sizes", "offline_steps=3000,offline_steps=4000"],
+     "offline_steps is given twice (3000 and 4000)"),
+    ("data", ["build", "hopper-random+expert", "--source", "d4rl", "--file", "random=a.hdf5", "--file",
+              "random=b.hdf5", "--file", "expert=c.hdf5"], "random is given twice (a.hdf5 and b.hdf5)"),
+    ("data", ["build", "hopper-random+expert", "--jobs", "1", "--jobs", "2"], "--jobs: given twice (1, then 2)"),
+    ("data", ["export", "hopper-random+expert", "--format", "d4rl", "--format", "minari"], "--format: given twice"),
+    ("data", ["export", "hopper-random+expert", "--format", "d4rl", "--id", "mine/x"], "--id names Minari datasets"),
+    ("train", ["bc", "--set", "lr=1e-3", "--set", "lr=1e-4"], "lr is given twice (0.001 and '1e-4')"),
+    ("train", ["bc", "--steps", "10", "--steps=20"], "--steps: given twice (10, then 20)"),
+    ("train", ["bc", "--resume", "--overwrite", "--out", "OUT"], "resume and overwrite contradict each other"),
+    ("sweep", ["run", "--algorithms", "bc", "--steps", "10", "--steps", "20"], "--steps: given twice"),
+    ("sweep", ["run", "--algorithms", "bc", "--steps", "10", "--set", "lr=1", "--set", "lr=2"], "lr is given twice"),
+    ("sweep", ["status", "--precision", "bf16"], "--precision names the runs of --seeds and --steps"),
+])
+def test_options_that_contradict_themselves_are_errors(command, argv, message, fresh_root, tmp_path, capsys):
+    """A repeated key or option would be taken by its last value without a word (which one was
+    meant cannot be known); each is refused before anything is read or written."""
+    from agents.cli import main as train_cli
+    from agents.sweep import main as sweep_cli
+
+    if command == "sweep" and argv[0] == "run":
+        pytest.importorskip("ray")  # without it, run stops first at the missing extra
+    argv = [str(tmp_path / "out") if a == "OUT" else a for a in argv] + (["--sizes", SIZES] if command == "train" else [])
+    main = {"data": data_cli, "train": train_cli, "sweep": sweep_cli}[command]
+    assert _exit_code(main, argv) == 2
+    assert message in capsys.readouterr().err
+    assert not fresh_root.exists() or not any(fresh_root.rglob("*.hdf5"))
+
+
 # --- resources: read-only root, full disk, foreign actions, umask ----------------------------------
 
 def test_a_read_only_root_is_a_clear_error(fresh_root, monkeypatch):
@@ -590,6 +757,48 @@ def test_a_read_only_root_is_a_clear_error(fresh_root, monkeypatch):
             load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
     finally:
         fresh_root.chmod(0o755)
+
+
+def test_options_that_multiply_processes_are_bounded_by_the_cores(fresh_root, capsys):
+    from agents.cli import main as train_cli
+    from imitate_data import build_dataset, machine_cores
+
+    too_many = machine_cores() + 1
+    assert data_cli(["build", "hopper-random+expert", "--sizes", SIZES, "--jobs", "100000", "--quiet"]) == 2
+    assert f"jobs must be a whole number of processes from 1 to {machine_cores()}" in capsys.readouterr().err
+    with pytest.raises(ValueError, match=f"from 1 to {machine_cores()}.*not {too_many}"):
+        build_dataset("hopper-random+expert", sizes=SMALL, jobs=too_many)
+    assert not fresh_root.exists() or not any(fresh_root.rglob("*.hdf5"))  # nothing recorded, no process started
+    assert _exit_code(train_cli, ["bc", "--sizes", SIZES, "--threads", str(too_many)]) == 2
+    assert f"--threads must be in [1, {machine_cores()}]" in capsys.readouterr().err
+
+
+def test_an_update_that_asks_for_more_memory_than_there_is_names_the_options(small_dataset, monkeypatch, tmp_path,
+                                                                             capsys):
+    """A batch size and width the ranges allow can still ask for more than the machine has: the
+    allocator's failure (a real one: 1 PiB) becomes an error naming the options and the memory asked."""
+    import torch
+
+    from agents import ALGORITHMS, train
+    from agents.cli import main as train_cli
+    from agents.loop import OutOfMemory
+
+    monkeypatch.setattr(ALGORITHMS["bc"], "update", lambda self, batch: torch.empty(1 << 50, dtype=torch.uint8))
+    with pytest.raises(OutOfMemory, match=r"bc: an update asked for 1.0 PiB at once, more than fits \(.* available "
+                                          r"here\).*batch_size=16, hidden=256"):
+        train("bc", small_dataset, **RUN)
+    assert train_cli(["bc", "--sizes", SIZES, "--steps", "5", "--set", "batch_size=16", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "imitate-train: error: bc: an update asked for 1.0 PiB" in err and "Traceback" not in err
+
+
+def test_a_cache_larger_than_the_memory_is_refused_before_it_is_made(copy_root, monkeypatch):
+    shutil.rmtree(_cache())
+    monkeypatch.setattr(storage, "available_memory", lambda: 1 << 10)
+    with pytest.raises(DatasetError, match=r"needs about [\d.]+ KiB for \d+ transitions, but 1.0 KiB are available.*"
+                                           r"--sizes offline_steps"):
+        load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+    assert not _cache().exists()
 
 
 def test_a_build_without_the_disk_it_needs_stops_before_recording(fresh_root, monkeypatch):
@@ -674,3 +883,116 @@ def test_an_export_folder_that_is_a_file_is_a_clear_error(copy_root, tmp_path, c
                          "--quiet"]) == 2
         assert f"{target} is a file, not a folder" in capsys.readouterr().err
     assert target.read_text() == "a file"
+
+
+# --- every printed repair hint is the exact command that repairs what it names -------------------
+
+def follow(message: str, capsys) -> str:
+    """Run the first command in backticks of ``message`` as a user would paste it, after checking
+    that it names this variant (a hint without --sizes would build the canonical dataset, and
+    leave the variant as it was); returns what it printed."""
+    import re
+    import shlex
+    import subprocess
+
+    commands = re.findall(r"`((?:imitate-data|rm) [^`]+)`", message)
+    assert commands, f"no command in: {message}"
+    argv = shlex.split(commands[0])
+    if argv[0] == "rm":
+        subprocess.run(argv, check=True)
+        return ""
+    assert "--sizes" in argv and DatasetSizes.parse(argv[argv.index("--sizes") + 1]) == SMALL, commands[0]
+    capsys.readouterr()
+    code = data_cli(argv[1:] + ["--quiet"])
+    out, err = capsys.readouterr()
+    assert code == (1 if argv[1] == "verify" else 0), err
+    return out + err
+
+
+def test_a_damaged_cache_of_a_variant_is_repaired_by_its_hint(copy_root, small_dataset, capsys):
+    _flip(_cache() / "transitions.npy", _cache().joinpath("transitions.npy").stat().st_size - 7)
+    with pytest.raises(DatasetError) as caught:
+        load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    follow(str(caught.value), capsys)
+    ds = load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    np.testing.assert_array_equal(ds.offline.observations, small_dataset.offline.observations)
+
+
+def test_an_unreadable_source_names_force_and_force_repairs_it(copy_root, small_dataset, capsys):
+    path = storage.dataset_path(source_id("hopper", "random", SMALL)) / "data" / "main_data.hdf5"
+    with open(path, "r+b") as f:
+        f.truncate(path.stat().st_size // 2)
+    for attempt in (lambda: load_dataset("hopper-random+expert", sizes=SMALL, progress=False),
+                    lambda: data_cli(["build", "hopper-random+expert", "--sizes", SIZES, "--quiet"])):
+        try:
+            assert attempt() == 2
+            message = capsys.readouterr().err
+        except DatasetError as e:
+            message = str(e)
+        assert "cannot be read" in message and "--force" in message, message
+    follow(message, capsys)
+    ds = load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    np.testing.assert_array_equal(ds.offline.observations, small_dataset.offline.observations)  # the same bytes again
+    assert verify("hopper-random+expert", SMALL, progress=False) == []
+
+
+def test_a_damaged_source_episode_leads_through_verify_to_its_repair(copy_root, small_dataset, capsys):
+    with h5py.File(storage.dataset_path(source_id("hopper", "random", SMALL)) / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_3/rewards"][0] += 1.0
+    shutil.rmtree(_cache())
+    with pytest.raises(DatasetError, match="does not match its sha256") as caught:
+        load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+    printed = follow(str(caught.value), capsys)  # verify: what is damaged, and the command that repairs it
+    assert "Repair with: `imitate-data build hopper-random+expert --force" in printed
+    follow(printed, capsys)
+    assert verify("hopper-random+expert", SMALL, progress=False) == []
+    ds = load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    np.testing.assert_array_equal(ds.offline.rewards, small_dataset.offline.rewards)
+
+
+def test_a_variant_not_built_names_the_build_that_makes_it(fresh_root, capsys):
+    with pytest.raises(DatasetError, match="is not ready") as caught:
+        load_dataset("hopper-random+expert", sizes=SMALL, build=False)
+    follow(str(caught.value), capsys)
+    assert len(load_dataset("hopper-random+expert", sizes=SMALL, build=False).offline) > SMALL.offline_steps
+
+
+def test_a_cache_folder_replaced_by_a_symlink_is_a_clear_error_and_its_hint_repairs_it(copy_root, tmp_path, capsys):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "mine.txt").write_text("not the package's")
+    shutil.rmtree(_cache())
+    _cache().symlink_to(elsewhere)
+    with pytest.raises(DatasetError, match=rf"{_cache()} is a symbolic link") as caught:
+        load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
+    assert (elsewhere / "mine.txt").read_text() == "not the package's"  # neither written through nor removed
+    follow(str(caught.value), capsys)
+    assert not _cache().is_symlink() and (elsewhere / "mine.txt").exists()
+    assert len(load_dataset("hopper-random+expert", sizes=SMALL, progress=False).offline) > 0
+    assert not _cache().is_symlink()
+
+
+def test_a_split_copied_without_its_sources_names_the_export_that_stands_alone(copy_root, tmp_path, monkeypatch,
+                                                                                capsys):
+    split = COMP.split_id("offline", SMALL)
+    alone = tmp_path / "alone"
+    shutil.copytree(storage.dataset_path(split), alone / split)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(alone))
+    with pytest.raises(DatasetError, match="links to the episodes of") as caught:
+        with storage.episode_groups(split) as groups:
+            groups[0]
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(copy_root))  # "where the sources are"
+    follow(str(caught.value), capsys)
+    exported = split.replace("/", "-export/", 1)
+    assert verify_minari_dataset(exported) == []
+    assert storage.read_metadata(exported)["content_sha256"] == storage.read_metadata(split)["content_sha256"]
+
+
+def test_a_damaged_cache_of_a_d4rl_import_is_repaired_by_the_command_verify_prints(fresh_root, tmp_path, capsys):
+    ds = _imported("d4rl", tmp_path)
+    _flip(storage.dataset_path(ds.minari_ids["expert"]) / storage.CACHE_DIR / "transitions.npy", 200)
+    assert data_cli(["verify", "hopper-random+expert", "--source", "d4rl", "--sizes", SIZES, "--quiet"]) == 1
+    printed = capsys.readouterr().out
+    assert "--file expert=" in printed and "--file random=" in printed  # the files it was imported from
+    follow(printed.split("Repair with: ")[1], capsys)
+    assert verify("hopper-random+expert", SMALL, progress=False, source="d4rl") == []

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import make_zoo
 from imitate_data import policies
 from imitate_data.files import sha256_file
 from imitate_data.zoo import ship as ship_module
@@ -87,9 +89,10 @@ def test_ship_picks_expert_and_medium_and_hashes_them(tmp_path, monkeypatch):
     monkeypatch.setenv("IMITATE_DATA_ZOO", str(zoo))
     policy = policies.load_policy("hopper", "expert", deterministic=True)
     assert policy(np.zeros(11), np.random.default_rng(0)).shape == (3,)
-    # A replaced or corrupted checkpoint is refused, with the way to restore it.
+    # A replaced or corrupted checkpoint is refused, with the way to restore it (git only for the shipped zoo).
     (zoo / "hopper" / "expert.pt").write_bytes((zoo / "hopper" / "medium.pt").read_bytes())
-    with pytest.raises(ValueError, match="does not match zoo.json.*git checkout"):
+    with pytest.raises(ValueError, match=r"does not match zoo.json.*Replace it \(and its sha256 in zoo.json\).*"
+                                         "unset IMITATE_DATA_ZOO"):
         policies.load_policy("hopper", "expert")
 
 
@@ -124,3 +127,37 @@ def test_shipped_checkpoint_loads_matches_its_hash_and_acts(task, level, monkeyp
         if terminated or truncated:
             break
     assert entry["return_deterministic"]["episodes"] == 100
+
+
+class _RunsOnLoad:
+    """Unpickled by a full ``torch.load``, it would create ``marker``: a hostile zoo file."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+@pytest.mark.parametrize("content", ["pickle", "other tensors"])
+def test_a_zoo_file_that_is_not_an_actor_is_a_clear_error_and_runs_nothing(content, tmp_path, monkeypatch, capsys):
+    """Its zoo.json agrees (a zoo made by hand, or both files replaced): what it holds is still refused,
+    naming the file, and never with torch's advice to load it with weights_only=False."""
+    from imitate_data.cli import main as data_cli
+
+    zoo, marker = tmp_path / "zoo", tmp_path / "ran"
+    make_zoo(zoo)
+    path = zoo / "hopper" / "expert.pt"
+    torch.save(_RunsOnLoad(marker) if content == "pickle" else {"weights": torch.zeros(3)}, path)
+    manifest = json.loads((zoo / "zoo.json").read_text())
+    manifest["hopper"]["expert"]["sha256"] = sha256_file(path)
+    (zoo / "zoo.json").write_text(json.dumps(manifest))
+    monkeypatch.setenv("IMITATE_DATA_ZOO", str(zoo))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    with pytest.raises(ValueError, match=rf"{path} is not a zoo policy: .*IMITATE_DATA_ZOO") as caught:
+        policies.load_policy("hopper", "expert")
+    assert "weights_only" not in str(caught.value)
+    assert data_cli(["build", "hopper-random+expert", "--sizes", "offline_steps=100", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{path} is not a zoo policy" in err and "weights_only" not in err
+    assert not marker.exists()
