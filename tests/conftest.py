@@ -2,11 +2,9 @@
 small test zoo (``helpers.make_zoo``; the shipped zoo is tested on its own in test_zoo.py)."""
 from __future__ import annotations
 
-import os
-
 import pytest
 
-from helpers import SMALL, make_zoo
+from helpers import SMALL, environment, make_zoo
 
 
 @pytest.fixture(scope="session")
@@ -36,13 +34,5 @@ def fresh_root(tmp_path, monkeypatch):
 def small_dataset(session_env):
     from imitate_data import load_dataset
 
-    old = {k: os.environ.get(k) for k in session_env}
-    os.environ.update(session_env)
-    try:
+    with environment(session_env):
         return load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v

@@ -6,6 +6,7 @@ files in those libraries' exact layouts."""
 from __future__ import annotations
 
 import contextlib
+import os
 from pathlib import Path
 from typing import Iterator
 
@@ -113,6 +114,22 @@ def state_keys(state: dict, prefix: str = "") -> list[str]:
         if isinstance(value, dict):
             rows += state_keys(value, f"{prefix}{key}/")
     return rows
+
+
+@contextlib.contextmanager
+def environment(variables: dict[str, str]) -> Iterator[None]:
+    """``variables`` set in ``os.environ`` inside the block, the old values back after it (a
+    session-scoped fixture cannot use monkeypatch)."""
+    old = {k: os.environ.get(k) for k in variables}
+    os.environ.update(variables)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 @contextlib.contextmanager

@@ -22,7 +22,7 @@ from agents.sweep import (FINAL_SEED_BASE, Run, execute, final_evaluation, main,
                           run_sweep, trained_state, unfinished, write_json)
 from agents.table import ResultError
 from agents.table import paper_scores
-from helpers import SMALL
+from helpers import SMALL, environment
 from imitate_data import list_datasets
 
 ray = pytest.importorskip("ray")  # the `test` extra installs it; without it only these tests skip
@@ -40,19 +40,13 @@ VOLATILE = {"wall_time_s", "resumed_from_step", "host", "cpu_capability", "finis
 def local_ray(session_env, small_dataset):
     # Ray's workers run at nice 15 unless told otherwise: beside training jobs they would get
     # almost no CPU and the test would time out.
-    env = session_env | {"RAY_worker_niceness": "0"}
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)  # the workers inherit the test's Minari root and zoo
-    # A Ray of its own even where a cluster runs on this machine (a sweep in progress): the
-    # workers must inherit this test's environment, and a cluster refuses num_cpus.
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield
-    ray.shutdown()
-    for k, v in old.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
+    # The workers inherit the test's Minari root and zoo. A Ray of its own even where a cluster
+    # runs on this machine (a sweep in progress): the workers must inherit this test's
+    # environment, and a cluster refuses num_cpus.
+    with environment(session_env | {"RAY_worker_niceness": "0"}):
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+        yield
+        ray.shutdown()
 
 
 def sweep_runs(root):

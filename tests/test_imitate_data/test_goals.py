@@ -3,7 +3,6 @@ their flat state for learners, byte-identical rebuilds, verify, Minari's reader,
 checks, success rates, and the agents trained on the flat state."""
 from __future__ import annotations
 
-import os
 import warnings
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from imitate_data import storage  # noqa: E402
 from imitate_data.cli import main as cli  # noqa: E402
 from imitate_data.registry import GOAL_TASKS, PROTOCOL_OFFLINE_STEPS, TASKS, parse_name  # noqa: E402
 from imitate_data.verify import verify  # noqa: E402
+from helpers import environment  # noqa: E402
 
 TINY = DatasetSizes(offline_steps=2000, expert_trajectories=4, few_expert_trajectories=2, expert_split_steps=100,
                     reference_episodes=3)
@@ -29,16 +29,8 @@ BUILT = ("pointmaze-umaze-random+expert", "pointmaze-umaze-medium+expert", "poin
 @pytest.fixture(scope="module")
 def goal_datasets(session_env):
     """The compositions of ``BUILT``, loaded (built in the session's Minari root)."""
-    old = {k: os.environ.get(k) for k in session_env}
-    os.environ.update(session_env)
-    try:
+    with environment(session_env):
         return {name: load_dataset(name, sizes=TINY, progress=False) for name in BUILT}
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def test_the_goal_conditioned_suite_is_listed_beside_the_locomotion_one(capsys):
