@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.algorithm} on {dataset.name}, seed {args.seed}, {last['step']} steps: normalized score "
               f"{last['normalized_score']:.1f} (D4RL scale {last['d4rl_normalized_score']:.1f}); log in {out}")
         if dataset.sizes.is_canonical:
-            print_comparison(dataset.name, last, args.eval_episodes, options_of(args.options))
+            print_comparison(dataset.name, last, args.eval_episodes, options)
     return 0
 
 
