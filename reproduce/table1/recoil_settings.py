@@ -37,7 +37,7 @@ import torch
 from tqdm import tqdm
 
 from agents.loop import Learner
-from agents.recoil import RULE_ORDER, ReCOIL, critic_diverged, critic_not_finite, critic_warmup, judge_critic_run
+from agents.recoil import RULE_ORDER, ReCOIL, critic_not_finite, judge_critic_run
 from agents.sweep import write_json
 from imitate_data import atomic_torch_save, list_datasets, load_dataset
 
@@ -90,7 +90,7 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
     # the dataclass defaults but for the setting tried, as the rule compares settings, not the task's choice
     learner = Learner.build("recoil", dataset, steps=steps, seed=seed, precision=precision,
                             **dataclasses.asdict(ReCOIL.Config(temperature=temperature, layernorm=layernorm)))
-    agent, cfg, generator = learner.algorithm, learner.config, learner.generator
+    agent, generator = learner.algorithm, learner.generator
     records = {"step": [], "critic_loss": [], "q_max_abs": [], "value_loss": [], "v_mean": [], "q_expert_mean": [],
                "awr_weight_mean": [], "awr_weight_capped": [], "expert_weight_share": []}
     probe = probe_indices(learner)
@@ -128,9 +128,8 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
         atomic_torch_save({"algorithm": agent.state_dict(), "generator": generator.get_state(),
                            "torch_rng": torch.get_rng_state(), "step": step, "records": records}, checkpoint)
     bar.close()
-    if reason is None:
-        reason = critic_diverged(records["step"], records["q_max_abs"], records["critic_loss"], cfg.expert_q,
-                                 critic_warmup(cfg.gamma, cfg.tau))
+    if reason is None:  # the rule's judgement of a stored run, on this one's records
+        reason, _ = judge_critic_run({"steps": steps, "records": records})
     result = {"task": dataset.composition.task, "dataset": dataset.name, "temperature": temperature,
               "layernorm": layernorm, "seed": seed, "precision": precision, "steps": steps,
               "record_every": record_every, "probe_expert_fraction": float(probe_is_expert.mean()),
