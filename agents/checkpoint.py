@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from imitate_data import TensorFileError, check_folder, file_lock, load_tensors
+from imitate_data.files import TensorFileError, check_folder, file_lock, load_tensors
 
 FORMAT = 2
 # What a checkpoint must hold to be checked and resumed: the run's identity (what ``train``
@@ -141,7 +141,7 @@ def check_dataset(path: Path, state: dict, dataset) -> None:
 def holding(out: Path) -> Iterator[None]:
     """``out``, a writable run folder, held by this process for the ``with`` block: a second run
     into it (another ``imitate-train``, a sweep task of the same run) is refused while it lasts,
-    and a lock left by a killed run is taken over (``imitate_data.file_lock``)."""
+    and a lock left by a killed run is taken over (``imitate_data.files.file_lock``)."""
     check_folder(out, "the run folder (--out)")
     with file_lock(out / LOCK, busy="another run trains into it. Wait for it to end (or stop it), or pass "
                                     "another --out."):

@@ -12,8 +12,9 @@ from agents import ALGORITHMS, train
 from agents.checkpoint import check_flags
 from agents.loop import PRECISIONS, resolve_precision
 from agents.table import PROTOCOL_STEPS, cell_comparison
-from imitate_data import (DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset, machine_cores,
-                          parse_arguments)
+from imitate_data import DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset
+from imitate_data.cli import parse_arguments
+from imitate_data.files import machine_cores
 
 
 # The committed Table 1 results of a clone of the repository (absent from an installed wheel).

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from imitate_data import progress_bar
+from imitate_data.progress import progress_bar
 
 from agents import checkpoint as checkpoints
 from agents.algorithm import Algorithm
@@ -29,8 +29,9 @@ from agents.compile import compile_losses
 from agents.data import TrainingData, prepare
 from agents.options import check_options, check_run_arguments, sizing_options
 from agents.registry import ALGORITHMS
-from imitate_data import (Composition, DatasetSizes, ImitationDataset, atomic_file, atomic_torch_save,
-                          available_memory, episode_returns, format_bytes, list_datasets, parse_dataset_name)
+from imitate_data import Composition, DatasetSizes, ImitationDataset, list_datasets, parse_dataset_name
+from imitate_data.collect import episode_returns
+from imitate_data.files import atomic_file, atomic_torch_save, available_memory, format_bytes
 
 EVAL_SEED_BASE = 10_000
 

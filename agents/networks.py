@@ -5,8 +5,8 @@ import torch
 from torch import nn
 
 # TwinQ and orthogonal_init are the zoo's SAC's too: the algorithms take every network from here.
-from imitate_data import (LOG_STD_MAX, LOG_STD_MIN, FP32Linear, TwinQ, gaussian_log_density,  # noqa: F401
-                          orthogonal_init, tanh_log_det)
+from imitate_data.nn import (LOG_STD_MAX, LOG_STD_MIN, FP32Linear, TwinQ, gaussian_log_density,  # noqa: F401
+                             orthogonal_init, tanh_log_det)
 
 ACTION_EPS = 1e-5  # actions are clipped to +-(1 - eps) before atanh / log-probabilities
 

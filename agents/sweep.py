@@ -44,8 +44,9 @@ from agents import checkpoint as checkpoints
 from agents.loop import Learner, expert_split_twins, make_config, native_bf16, resolved_config, train
 from agents.registry import ALGORITHMS
 from agents.table import ResultError, check_result, key_of, read_result, stem_of, twin_cells, write_table
-from imitate_data import (DatasetError, DatasetSizes, atomic_write_text, list_datasets, load_dataset,
-                          parse_arguments, parse_dataset_name)
+from imitate_data import DatasetError, DatasetSizes, list_datasets, load_dataset, parse_dataset_name
+from imitate_data.cli import parse_arguments
+from imitate_data.files import atomic_write_text
 
 RUNS_ROOT = Path("runs") / "sweep"  # checkpoints and logs: not committed (runs/ is gitignored)
 RESULTS_ROOT = Path("results") / "runs"  # one JSON per finished run: committed
@@ -449,7 +450,7 @@ def run_sweep(runs: list[Run], *, address: str | None = None, max_retries: int =
     arrives; returns (finished now, failed with their errors). Starts a local Ray on every core,
     or joins ``address`` (``auto``, ``ray://host:10001``; ``join_ray``, ``connect_timeout``
     seconds), unless Ray is already initialised."""
-    from imitate_data import progress_bar
+    from imitate_data.progress import progress_bar
 
     ray = _import_ray()
     problems = [p for p in map(conflict, runs) if p]

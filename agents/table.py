@@ -18,7 +18,8 @@ import numpy as np
 from agents.loop import expert_split_twins
 from agents.recoil import ReCOIL, critic_diverged, critic_warmup
 from agents.registry import ALGORITHMS
-from imitate_data import DatasetSizes, atomic_file, list_datasets
+from imitate_data import DatasetSizes, list_datasets
+from imitate_data.files import atomic_file
 
 PAPER_TABLE = Path(__file__).with_name("paper_table1.json")
 SCALES = {"d4rl": "d4rl_normalized_score", "ours": "normalized_score"}

@@ -32,7 +32,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
-from imitate_data import policies, storage
+from imitate_data import minari_writer, policies
 from imitate_data.collect import WorkerPool, collect
 from imitate_data.registry import env_id
 
@@ -57,7 +57,7 @@ def builder(task: str, policy, steps: int) -> tuple[float, float]:
     with tempfile.TemporaryDirectory() as root:
         os.environ["MINARI_DATASETS_PATH"] = root
         start = time.perf_counter()
-        storage.write_minari_dataset("bench/ours-v0", env, {}, episodes=episodes, sources=["x"] * len(episodes))
+        minari_writer.write_minari_dataset("bench/ours-v0", env, {}, episodes=episodes, sources=["x"] * len(episodes))
         return collect_s, time.perf_counter() - start
 
 

@@ -9,7 +9,7 @@ into the same flat arrays (what users otherwise write by hand).
 
 "first load" copies the composition's sources and splits without their transition caches into a
 scratch root (``--scratch``, default a temporary folder; the copy is not timed) and times
-``load_dataset`` there: it flattens both splits (``storage.flatten``, every episode checked by its
+``load_dataset`` there: it flattens both splits (``transition_cache.flatten``, every episode checked by its
 sha256) and writes their caches. The flatten alone is also printed in CPU seconds, which the
 other jobs of a shared machine inflate less than wall time.
 
@@ -52,11 +52,11 @@ def ours(name, sizes) -> float:
 
 def ours_unverified(name, sizes, split_ids) -> float:
     """``ours`` as the first load after the cache changed: no stamp, every file hashed."""
-    from imitate_data import storage
+    from imitate_data import storage, transition_cache
 
     for sid in split_ids:
-        (storage.dataset_path(sid) / storage.CACHE_DIR / storage.STAMP_FILE).unlink(missing_ok=True)
-    storage._VERIFIED.clear()
+        (storage.dataset_path(sid) / transition_cache.CACHE_DIR / transition_cache.STAMP_FILE).unlink(missing_ok=True)
+    transition_cache._VERIFIED.clear()
     return ours(name, sizes)
 
 
@@ -84,19 +84,19 @@ def first_load(name: str, sizes, dataset_ids: list[str], scratch: Path) -> tuple
     flattening the offline split there)."""
     import shutil
 
-    from imitate_data import storage
+    from imitate_data import storage, transition_cache
 
     root = scratch / "minari"
     shutil.rmtree(root, ignore_errors=True)
     for sid in dataset_ids:
-        shutil.copytree(storage.dataset_path(sid), root / sid, ignore=shutil.ignore_patterns(storage.CACHE_DIR))
+        shutil.copytree(storage.dataset_path(sid), root / sid, ignore=shutil.ignore_patterns(transition_cache.CACHE_DIR))
     with storage.minari_env(root):
         start = time.perf_counter()
         ds = load_dataset(name, build=True, sizes=sizes, progress=False)
         ds.offline.sample(256, np.random.default_rng(0))
         wall = time.perf_counter() - start
         cpu = time.process_time()
-        storage.flatten(ds.minari_ids["offline"])
+        transition_cache.flatten(ds.minari_ids["offline"])
         cpu = time.process_time() - cpu
     shutil.rmtree(root)
     return wall, cpu
@@ -121,13 +121,13 @@ def main() -> None:
     torch.set_num_threads(1)
     sizes = DatasetSizes.parse(args.sizes)
     ds = load_dataset(args.name, sizes=sizes)  # builds it if needed (not timed)
-    from imitate_data import storage
+    from imitate_data import storage, transition_cache
 
     ours(args.name, sizes)  # leaves the stamps
     ours_s = statistics.median(ours(args.name, sizes) for _ in range(args.repeats))
     check_s = statistics.median(ours_unverified(args.name, sizes, ds.minari_ids.values()) for _ in range(args.repeats))
     cache_mb = sum(p.stat().st_size for sid in ds.minari_ids.values()
-                   for p in (storage.dataset_path(sid) / storage.CACHE_DIR).glob("*.npy")) / 1e6
+                   for p in (storage.dataset_path(sid) / transition_cache.CACHE_DIR).glob("*.npy")) / 1e6
     minari_s = statistics.median(with_minari(ds.minari_ids["offline"]) for _ in range(max(1, args.repeats // 2)))
     recipe = zoo.recipe(ds.composition, sizes)
     copied = [recipe.offline_source, recipe.expert_source, *ds.minari_ids.values()]

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 
 from gymnasium.envs.registration import EnvSpec
 
-from imitate_data import storage
+from imitate_data import minari_writer, storage, transition_cache
 from imitate_data.envs import spec_from_json
 from imitate_data.episode import Episode
 from imitate_data.errors import DatasetError
-from imitate_data.storage import EnvLike, EpisodeLink
+from imitate_data.minari_writer import EnvLike, EpisodeLink
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,7 @@ def splits_status(rec: SplitRecipe, check_sources: bool = True) -> list[str]:
     for sid in rec.split_ids.values():
         if (problem := split_problem(sid, sources, rec.expert_source, scores)) is not None:
             problems.append(problem)
-        elif (cache := storage.cache_status(sid)) is not None:
+        elif (cache := transition_cache.cache_status(sid)) is not None:
             problems.append(f"{sid} transition cache: {cache}")
     return problems
 
@@ -146,10 +146,10 @@ def compose_splits(rec: SplitRecipe, env: EnvLike, metadata: dict, provenance: d
                 episodes = _expert_split_episodes(rec.expert_source, rec.expert_split_steps)
                 split_metadata["description"] = (f"{rec.name}: the first {rec.expert_split_steps} transitions of "
                                                  f"{rec.expert_source} (also inside the offline split, as in the references).")
-                storage.write_minari_dataset(sid, env, split_metadata, episodes=episodes,
+                minari_writer.write_minari_dataset(sid, env, split_metadata, episodes=episodes,
                                              sources=["expert"] * len(episodes))
-        if storage.cache_status(sid) is not None:
-            storage.write_cache(sid, storage.flatten(sid, progress=progress))
+        if transition_cache.cache_status(sid) is not None:
+            transition_cache.write_cache(sid, transition_cache.flatten(sid, progress=progress))
 
 
 def _write_offline_split(rec: SplitRecipe, sid: str, env: EnvLike, metadata: dict, fix: str) -> None:
@@ -168,4 +168,4 @@ def _write_offline_split(rec: SplitRecipe, sid: str, env: EnvLike, metadata: dic
               for i, a in enumerate(storage.episode_attrs(rec.offline_source))]
     metadata["description"] = (f"{rec.name}: the first {n_expert} trajectories of {rec.expert_source} and "
                                f"all of {rec.offline_source} (episodes are links to those datasets).")
-    storage.write_minari_dataset(sid, env, metadata, links=links)
+    minari_writer.write_minari_dataset(sid, env, metadata, links=links)

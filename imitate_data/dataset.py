@@ -11,9 +11,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from imitate_data import sources, storage
+from imitate_data import sources, storage, transition_cache
 from imitate_data.errors import DatasetError
-from imitate_data.registry import Composition, DatasetSizes, InputTypeError, check_name
+from imitate_data.registry import Composition, DatasetSizes, InputTypeError
 from imitate_data.sources import Inputs, Plan, Source
 from imitate_data.transitions import Transitions
 
@@ -97,9 +97,9 @@ class ImitationDataset:
             return {split: minari.load_dataset(sid) for split, sid in self.minari_ids.items()}
 
 
-def check_arguments(name: object, sizes: object, files: object = None, folder: object = None) -> None:
-    """Clear errors for arguments of the wrong type, before anything is read or written."""
-    check_name(name)
+def check_arguments(sizes: object, files: object = None, folder: object = None) -> None:
+    """Clear errors for arguments of the wrong type, before anything is read or written (the
+    name's are ``sources.composition``'s)."""
     if not isinstance(sizes, DatasetSizes):
         raise InputTypeError(f"sizes must be a DatasetSizes, e.g. DatasetSizes(offline_steps=5000) (or "
                              f"DatasetSizes.parse('offline_steps=5000')), not {type(sizes).__name__} ({sizes!r}).")
@@ -115,7 +115,7 @@ def build_dataset(name: str, sizes: DatasetSizes = DatasetSizes(), *, progress: 
                   force: bool = False, jobs: int = 1) -> None:
     """Record and compose ``name`` (and its sources) from the zoo unless already built and
     current; ``jobs`` processes record (the same bytes whatever their number)."""
-    check_arguments(name, sizes)
+    check_arguments(sizes)
     zoo = sources.get(sources.DEFAULT)
     zoo.build(zoo.plan(sources.composition(name, zoo), sizes, Inputs()), progress=progress, force=force, jobs=jobs)
 
@@ -147,7 +147,7 @@ def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes:
     ``source="minari"`` composes datasets in the local Minari root (``download=True``: let
     Minari fetch them), including the robotics compositions (``robotics_datasets()``).
     """
-    check_arguments(name, sizes, files, folder)
+    check_arguments(sizes, files, folder)
     found = sources.get(source)
     plan = found.plan(sources.composition(name, found), sizes, Inputs(files, folder, download))
     make_ready(found, plan, build=build, progress=progress, jobs=jobs)
@@ -156,7 +156,7 @@ def load_dataset(name: str, *, build: bool = True, progress: bool = True, sizes:
 
 def load_splits(comp: Composition, sizes: DatasetSizes, split_ids: dict[str, str]) -> ImitationDataset:
     """The splits ``split_ids`` as they are on disk, no status checks (``load_dataset`` makes them ready first)."""
-    splits = {split: Transitions(**storage.load_cache(sid)) for split, sid in split_ids.items()}
+    splits = {split: Transitions(**transition_cache.load_cache(sid)) for split, sid in split_ids.items()}
     ds = ImitationDataset(comp.name, comp, sizes, splits["offline"], splits["expert"],
                           storage.read_metadata(split_ids["offline"]), split_ids)
     ds._scores()  # the scores that normalise every result: checked before anything trains on the data

@@ -8,12 +8,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from imitate_data import storage
+from imitate_data import minari_writer, storage
 from imitate_data.dataset import ImitationDataset
 from imitate_data.files import atomic_file, check_folder, clear_stale_files
 from imitate_data.registry import VERSION
 
-# Keys Minari and storage.write_minari_dataset fill in themselves for the new dataset.
+# Keys Minari and minari_writer.write_minari_dataset fill in themselves for the new dataset.
 _MINARI_MANAGED = ("observation_space", "action_space", "env_spec", "eval_env_spec", "dataset_id", "total_episodes",
                    "total_steps", "minari_version", "dataset_size", "data_format", "jpeg_encoding", "content_sha256",
                    "metadata_sha256")
@@ -75,11 +75,11 @@ def export_minari(dataset: ImitationDataset, prefix: str | None = None, root: Pa
     if root is not None:
         root = check_folder(Path(root).expanduser(), "the Minari root to export to")
     for split, sid in dataset.minari_ids.items():
-        spaces = storage.spaces_of(sid)
+        spaces = minari_writer.spaces_of(sid)
         metadata = {k: v for k, v in storage.read_metadata(sid).items() if k not in _MINARI_MANAGED}
         for key in ("author", "author_email"):  # Minari stores sets, which JSON gives back as lists
             if isinstance(metadata.get(key), (list, tuple)):
                 metadata[key] = set(metadata[key])
         metadata["imitate_data"] = {**metadata.get("imitate_data", {}), "kind": "export", "exported_from": sid}
-        storage.write_minari_dataset(ids[split], spaces, metadata, copy_of=sid, root=root)
+        minari_writer.write_minari_dataset(ids[split], spaces, metadata, copy_of=sid, root=root)
     return [ids[split] for split in dataset.minari_ids]

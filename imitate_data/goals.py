@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from imitate_data import storage
+from imitate_data import minari_writer
 from imitate_data.envs import make_env as make_registered
 from imitate_data.registry import GOAL_TASKS, env_id
-from imitate_data.storage import EnvSpaces
+from imitate_data.minari_writer import EnvSpaces
 
 
 def is_goal_task(task: str) -> bool:
@@ -35,4 +35,4 @@ def data_spaces(env: gym.Env) -> EnvSpaces:
 
 def layout(env: gym.Env) -> dict[str, list[int]]:
     """``{entry: [start, stop]}`` of the flat state of ``env`` (from ``make_env``)."""
-    return storage.observation_layout(env.env.observation_space)
+    return minari_writer.observation_layout(env.env.observation_space)

@@ -10,7 +10,7 @@ the mapped bytes. h5py is still used where libhdf5 is fast: opening the file and
 root group's links (one C loop over all of them).
 
 Nothing found here is trusted on its own: ``EpisodeReader.episode`` returns raw views, and the
-caller (``storage.flatten``) checks every episode's sha256 against its attribute and the
+caller (``transition_cache.flatten``) checks every episode's sha256 against its attribute and the
 dataset's ``content_sha256``; an episode whose digest disagrees is read again through h5py
 before anything is called damaged. Any structure this reader does not know (another superblock
 or header version, chunked, compressed, compact or external storage, committed datatypes, a

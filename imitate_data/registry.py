@@ -75,13 +75,6 @@ class InputTypeError(TypeError, ValueError):
     """An argument of the wrong type (also a ValueError, so that the command lines report it as bad input)."""
 
 
-def check_name(name: object, what: str = "dataset name") -> str:
-    if not isinstance(name, str):
-        raise InputTypeError(f"The {what} must be a string such as 'hopper-random+expert', not "
-                             f"{type(name).__name__} ({name!r}). All datasets: imitate-data list.")
-    return name
-
-
 # (low, high) of each DatasetSizes field: high keeps a build within what a machine holds
 # (offline_steps=10M of Ant is about 9 GB on disk) and the seed within numpy's 32-bit seeds.
 SIZE_BOUNDS: dict[str, tuple[int, int]] = {
@@ -229,18 +222,33 @@ def list_datasets(suite: str = "locomotion") -> list[str]:
     return [name for name, c in COMPOSITIONS.items() if c.task in tasks]
 
 
-def parse_name(name: str) -> Composition:
-    """``hopper-random+expert`` or ``hopper-random+expert-v0`` -> its Composition."""
-    base = check_name(name).strip()
+def normalise_name(name: object) -> str:
+    """A dataset name as given, checked and normalised where it comes in (``sources.composition``):
+    a string, stripped, its ``-v0`` suffix removed; another version is refused."""
+    if not isinstance(name, str):
+        raise InputTypeError(f"The dataset name must be a string such as 'hopper-random+expert', not "
+                             f"{type(name).__name__} ({name!r}). All datasets: imitate-data list.")
+    base = name.strip()
     suffix = f"-v{VERSION}"
     if base.endswith(suffix):
-        base = base[: -len(suffix)]
-    elif base.rsplit("-v", 1)[-1].isdigit():
+        return base[: -len(suffix)]
+    if base.rsplit("-v", 1)[-1].isdigit():
         raise ValueError(f"{name!r}: version {base.rsplit('-v', 1)[-1]} does not exist; "
                          f"this is imitate-data dataset version {VERSION} ({base.rsplit('-v', 1)[0]}-v{VERSION}).")
+    return base
+
+
+def registered(base: str) -> Composition:
+    """The registry's composition of a normalised name (``normalise_name``); an unknown one is
+    refused with the close matches."""
     if base in COMPOSITIONS:
         return COMPOSITIONS[base]
     close = difflib.get_close_matches(base, COMPOSITIONS, n=3, cutoff=0.5)
     hint = f" Close matches: {', '.join(close)}." if close else ""
-    raise ValueError(f"Unknown dataset {name!r}.{hint} All datasets: imitate-data list "
+    raise ValueError(f"Unknown dataset {base!r}.{hint} All datasets: imitate-data list "
                      f"(or imitate_data.list_datasets()).")
+
+
+def parse_name(name: str) -> Composition:
+    """``hopper-random+expert`` or ``hopper-random+expert-v0`` -> its Composition."""
+    return registered(normalise_name(name))

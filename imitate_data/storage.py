@@ -1,11 +1,12 @@
-"""Minari datasets and their transition caches under a Minari root: ids to paths, reads,
-writes, integrity.
+"""Minari datasets under a Minari root: ids to paths, locks, metadata, reference scores and
+episode reads.
 
 Every dataset is a real Minari 0.5 dataset (``<root>/<id>/data/{metadata.json,
 main_data.hdf5}``). Source datasets hold their episodes; the splits of a composition hold
 HDF5 external links to the source episodes they contain, so the 1M random transitions are
 stored once however many compositions use them, and ``minari.load_dataset`` still reads each
-split as an ordinary dataset.
+split as an ordinary dataset. Writing them is ``minari_writer``'s; the flat transition arrays
+made from them and cached beside them are ``transition_cache``'s.
 
 Every function that maps a dataset id to files takes the root explicitly (``root=None``: the
 current one, ``minari_root()``), so that nothing here needs ``$MINARI_DATASETS_PATH`` changed to
@@ -25,26 +26,17 @@ import json
 import math
 import os
 import re
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Protocol
+from typing import Iterator
 
-import gymnasium as gym
 import h5py
 import numpy as np
-from gymnasium.envs.registration import EnvSpec
 
-from imitate_data.episode import EPISODE_KEYS, Episode, content_digest, episode_digest
+from imitate_data.episode import EPISODE_KEYS, episode_digest
 from imitate_data.errors import DatasetError
-from imitate_data.files import (atomic_write_text, available_memory, check_folder, clear_stale_staging, file_lock,
-                                format_bytes, sha256_file, staging_dir, writing)
+from imitate_data.files import check_folder, clear_stale_staging, file_lock
 from imitate_data.hdf5_direct import EpisodeReader, Unsupported
-from imitate_data.packed import FLOAT_KEYS, split_rows
 from imitate_data.registry import DatasetSizes, sizes_argument
-
-CACHE_DIR = "transitions"
-CACHE_FORMAT = 2
-CACHE_FILES = ("transitions", "terminals", "timeouts", "is_expert", "episode_starts", "initial_observations")
 
 ROOT_ENV = "MINARI_DATASETS_PATH"
 _RESOLVED_ROOTS: dict[str, Path] = {}
@@ -123,75 +115,6 @@ def check_room(folder: Path, need_bytes: int) -> None:
                  f"Point {ROOT_ENV} at a folder with more room (now {minari_root()}).")
 
 
-@dataclass(frozen=True)
-class EpisodeLink:
-    """An episode of a composition that lives in a source dataset."""
-
-    source_id: str
-    index: int
-    steps: int
-    sha256: str
-
-
-class EnvLike(Protocol):
-    """What writing a Minari dataset needs of an environment: a ``gym.Env``, or ``EnvSpaces``."""
-
-    observation_space: gym.Space
-    action_space: gym.Space
-    spec: EnvSpec | None
-
-
-@dataclass(frozen=True)
-class EnvSpaces:
-    """The spaces and spec of an environment without making it: the Adroit environments need
-    gymnasium-robotics and FrankaKitchen-v1 cannot be made at all with current mujoco, yet their
-    data must still import."""
-
-    observation_space: gym.Space
-    action_space: gym.Space
-    spec: EnvSpec | None
-
-
-def spaces_of(dataset_id: str, root: Path | None = None) -> EnvSpaces:
-    """The spaces and environment spec recorded in a Minari dataset's metadata."""
-    from minari.serialization import deserialize_space
-
-    meta = read_metadata(dataset_id, root)
-    try:  # parsing imports nothing: the spec is only ever made through envs.make_env
-        spec = EnvSpec.from_json(meta["env_spec"]) if "env_spec" in meta else None
-        return EnvSpaces(deserialize_space(meta["observation_space"]), deserialize_space(meta["action_space"]), spec)
-    except Exception as e:  # noqa: BLE001 - json, EnvSpec and Minari's deserialisers raise several kinds
-        raise DatasetError(f"{dataset_id}: the spaces or env_spec in its metadata.json cannot be read "
-                           f"({type(e).__name__}: {e}).") from None
-
-
-def stored_space(space: gym.Space) -> gym.Space:
-    """``space`` as the data is stored: a floating ``Box`` becomes float32, the dtype of every
-    observation and action written here (MuJoCo declares float64 observations), in a ``Dict`` too."""
-    if isinstance(space, gym.spaces.Dict):
-        return gym.spaces.Dict({key: stored_space(sub) for key, sub in space.spaces.items()})
-    if isinstance(space, gym.spaces.Box) and np.issubdtype(space.dtype, np.floating) and space.dtype != np.float32:
-        return gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), space.shape, np.float32)
-    return space
-
-
-def observation_layout(space: gym.Space) -> dict[str, list[int]] | None:
-    """Where each entry of a ``Dict`` of flat boxes lies in its flat state, ``{key: [start, stop]}``
-    (None for any other space). The flat state is ``gymnasium.spaces.flatten``'s: the entries side
-    by side in the Dict's key order, which Gymnasium sorts and HDF5 lists groups in, so that a
-    Dict episode is read back flat (``read_episode``) in the same order."""
-    if not isinstance(space, gym.spaces.Dict):
-        return None
-    keys = list(space.spaces)
-    if keys != sorted(keys) or not all(isinstance(sub, gym.spaces.Box) and len(sub.shape) == 1
-                                       for sub in space.spaces.values()):
-        raise DatasetError(f"Dict observations are stored only as flat boxes in sorted key order, not {space}.")
-    layout, start = {}, 0
-    for key in keys:
-        layout[key] = [start, start + space[key].shape[0]]
-        start += space[key].shape[0]
-    return layout
-
 
 def missing_sources(dataset_id: str, root: Path | None = None) -> list[str]:
     """The sources whose episodes split ``dataset_id`` links to and that are not in this Minari
@@ -230,85 +153,10 @@ def missing_sources_message(dataset_id: str, missing: list[str], root: Path | No
             f"`imitate-data export {command_arguments(metadata)} --format minari`{inputs} where the sources are.")
 
 
-def write_minari_dataset(dataset_id: str, env: EnvLike, metadata: dict,
-                         episodes: list[Episode] | None = None, sources: list[str] | None = None,
-                         links: list[EpisodeLink] | None = None, copy_of: str | None = None,
-                         root: Path | None = None) -> None:
-    """Write a Minari dataset atomically: own ``episodes`` (tagged by ``sources``, e.g.
-    'random'/'expert'), ``links`` to episodes of datasets that already exist (in the same root), or
-    a copy of every episode of dataset ``copy_of`` (of the current root; ``copy_episodes``)."""
-    from minari import __version__ as minari_version
-    from minari.dataset.minari_storage import MinariStorage
 
-    final = dataset_path(dataset_id, root)
-    with writing(final, "dataset"), staging_dir(final) as tmp:
-        data = tmp / "data"
-        storage = MinariStorage.new(data, observation_space=stored_space(env.observation_space),
-                                    action_space=stored_space(env.action_space), env_spec=env.spec)
-        digests: list[str] = []
-        layout = observation_layout(env.observation_space)
-        with h5py.File(data / "main_data.hdf5", "w", track_order=True) as f:
-            if episodes is not None:
-                for i, (episode, source) in enumerate(zip(episodes, sources, strict=True)):
-                    group = f.create_group(f"episode_{i}")
-                    for key in EPISODE_KEYS:
-                        if key == "observations" and layout is not None:  # flat in memory, a Dict on disk
-                            entries = group.create_group(key)
-                            for entry, (start, stop) in layout.items():
-                                entries.create_dataset(entry, data=episode.observations[:, start:stop])
-                        else:
-                            group.create_dataset(key, data=getattr(episode, key))
-                    group.create_group("infos")  # Minari gives infos=None without it
-                    sha = episode_digest(*(getattr(episode, key) for key in EPISODE_KEYS))
-                    group.attrs.update({"id": i, "seed": episode.seed, "total_steps": len(episode),
-                                        "source": source, "sha256": sha})
-                    if episode.success is not None:
-                        group.attrs["success"] = episode.success
-                    digests.append(sha)
-                total_steps = sum(len(e) for e in episodes)
-            elif copy_of is not None:
-                digests, total_steps = copy_episodes(copy_of, f)
-            else:
-                for i, link in enumerate(links):
-                    target = os.path.relpath(dataset_path(link.source_id, root) / "data" / "main_data.hdf5",
-                                             final / "data")
-                    f[f"episode_{i}"] = h5py.ExternalLink(target, f"/episode_{link.index}")
-                    digests.append(link.sha256)
-                total_steps = sum(link.steps for link in links)
-        storage.update_metadata({
-            **metadata, "dataset_id": dataset_id, "total_episodes": len(digests),
-            "total_steps": int(total_steps), "minari_version": minari_version,
-            "content_sha256": content_digest(digests),
-        })
-        storage.update_metadata({"dataset_size": storage.get_size()})
-        written = json.loads((data / "metadata.json").read_text())  # the values as JSON gives them back
-        storage.update_metadata({"metadata_sha256": metadata_digest(written)})
-
-
-def copy_episodes(dataset_id: str, f: h5py.File) -> tuple[list[str], int]:
-    """Every episode of ``dataset_id`` (through its links) copied into ``f`` as ``episode_<i>``,
-    each checked against its sha256 first (read as ``flatten`` reads it), so that damaged data is
-    refused rather than given a new digest; returns (digests, steps). HDF5 copies each group in one
-    call (datasets, ``infos`` and attributes), about four times faster than reading every array
-    into Python and writing it back."""
-    metadata = read_metadata(dataset_id)
-    digests, steps = [], 0
-    with episode_groups(dataset_id) as groups:
-        for i in range(len(groups)):
-            arrays, attrs = groups.read(i)
-            digest = episode_digest(*(arrays[key] for key in EPISODE_KEYS))
-            if digest != attrs["sha256"]:
-                arrays, attrs = groups.read(i, direct=False)
-                digest = episode_digest(*(arrays[key] for key in EPISODE_KEYS))
-            steps += len(arrays["rewards"])
-            del arrays  # views of the memory maps, which close with the files
-            if digest != attrs["sha256"]:
-                raise DatasetError(f"{dataset_id} episode {i} does not match its sha256: the Minari data is damaged, "
-                                   f"and is not copied. {_verify_hint(metadata)}")
-            f.copy(groups[i], f"episode_{i}")
-            f[f"episode_{i}"].attrs["id"] = i  # its index here, not in the dataset it came from
-            digests.append(digest)
-    return digests, steps
+def verify_hint(metadata: dict) -> str:
+    """The command that names what is damaged in the dataset ``metadata`` describes, and its repair."""
+    return f"`imitate-data verify {command_arguments(metadata)}` names what is damaged and the command that repairs it."
 
 
 # The metadata that decides results (what the data is, its spaces and environment, the
@@ -524,238 +372,3 @@ def episode_groups(dataset_id: str, root: Path | None = None) -> Iterator[Episod
     """The episodes of ``dataset_id``'s HDF5 file, open for the ``with`` block."""
     with open_hdf5(dataset_id, root) as f, contextlib.ExitStack() as stack:
         yield EpisodeGroups(f, _root(root), dataset_id, stack)
-
-
-def flatten(dataset_id: str, progress: bool = False, root: Path | None = None) -> dict[str, np.ndarray]:
-    """Episodes -> flat transition arrays (the only per-episode pass over the HDF5 data).
-
-    Each episode is read from a memory map of its file (``EpisodeGroups.read``) and checked as it
-    is copied: its shapes, its sha256 against its attribute (an episode that disagrees is read
-    again through h5py before it is called damaged) and, at the end, all digests against the
-    dataset's ``content_sha256`` and the floats for NaN and inf."""
-    from imitate_data.progress import progress_bar
-
-    metadata = read_metadata(dataset_id, root)
-    n, n_episodes = metadata["total_steps"], metadata["total_episodes"]
-    with episode_groups(dataset_id, root) as groups:
-        first, _ = groups.read(0)
-        obs_dim, act_dim = first["observations"].shape[1], first["actions"].shape[1]
-        del first
-        # The flat arrays, and the packed block write_cache concatenates from them: checked before
-        # they are allocated, since pages of an array too large are refused only when touched.
-        need = n * ((2 * obs_dim + act_dim + 1) * 4 * 2 + 3) + n_episodes * (8 + obs_dim * 4)
-        if (free := available_memory()) is not None and need > free:
-            raise DatasetError(f"{dataset_id}: its transition cache is made in memory and needs about "
-                               f"{format_bytes(need)} for {n} transitions, but {format_bytes(free)} are available: "
-                               "free memory, or build a smaller variant (--sizes offline_steps=...).")
-        out = {
-            "observations": np.empty((n, obs_dim), np.float32),
-            "next_observations": np.empty((n, obs_dim), np.float32),
-            "actions": np.empty((n, act_dim), np.float32),
-            "rewards": np.empty(n, np.float32),
-            "terminals": np.empty(n, bool),
-            "timeouts": np.empty(n, bool),
-            "is_expert": np.empty(n, bool),
-            "episode_starts": np.empty(n_episodes, np.int64),
-            "initial_observations": np.empty((n_episodes, obs_dim), np.float32),
-        }
-        t = 0
-        digests, damaged = [], None
-        for i in progress_bar(range(n_episodes), desc=f"flatten {dataset_id}", disable=not progress,
-                      leave=False, dynamic_ncols=True):
-            episode, attrs = groups.read(i)
-            digest = episode_digest(*(episode[key] for key in EPISODE_KEYS))
-            if digest != attrs["sha256"]:
-                episode, attrs = groups.read(i, direct=False)
-                digest = episode_digest(*(episode[key] for key in EPISODE_KEYS))
-            digests.append(digest)
-            if damaged is None and digest != attrs["sha256"]:
-                damaged = i
-            obs = episode["observations"]
-            steps = len(episode["rewards"])
-            if t + steps > n:
-                raise DatasetError(f"{dataset_id}: episodes hold more steps than total_steps={n}.")
-            shapes = tuple(episode[key].shape for key in EPISODE_KEYS)
-            expected = ((steps + 1, obs_dim), (steps, act_dim), (steps,), (steps,), (steps,))
-            if shapes != expected:
-                raise DatasetError(f"{dataset_id} episode {i}: arrays of shapes {shapes}, expected {expected} "
-                                   f"({', '.join(EPISODE_KEYS)}): the Minari data is damaged. {_verify_hint(metadata)}")
-            out["observations"][t:t + steps] = obs[:-1]
-            out["next_observations"][t:t + steps] = obs[1:]
-            out["actions"][t:t + steps] = episode["actions"]
-            out["rewards"][t:t + steps] = episode["rewards"]
-            out["terminals"][t:t + steps] = episode["terminations"]
-            out["timeouts"][t:t + steps] = episode["truncations"]
-            out["is_expert"][t:t + steps] = attrs["source"] == "expert"
-            out["episode_starts"][i] = t
-            out["initial_observations"][i] = obs[0]
-            t += steps
-            del episode, obs  # views of the memory maps, which close with the files
-    if t != n:
-        raise DatasetError(f"{dataset_id}: episodes hold {t} steps but total_steps is {n}.")
-    for key in ("observations", "next_observations", "actions", "rewards"):
-        if not np.isfinite(out[key]).all():
-            bad = int(np.flatnonzero(~np.isfinite(out[key]).reshape(n, -1).all(1))[0])
-            raise DatasetError(f"{dataset_id}: {key} holds NaN or inf (first at transition {bad}).")
-    if damaged is not None or content_digest(digests) != metadata["content_sha256"]:
-        where = f"episode {damaged} does not match its sha256" if damaged is not None else \
-            "its episodes do not match its content_sha256"
-        raise DatasetError(f"{dataset_id}: {where}: the Minari data is damaged. {_verify_hint(metadata)}")
-    return out
-
-
-def _verify_hint(metadata: dict) -> str:
-    return f"`imitate-data verify {command_arguments(metadata)}` names what is damaged and the command that repairs it."
-
-
-def write_cache(dataset_id: str, arrays: dict[str, np.ndarray], root: Path | None = None) -> None:
-    """Store flat arrays as ``.npy`` files beside the Minari data, with a manifest naming the
-    dataset checksum they were made from and a sha256 per file (and the verified stamp)."""
-    content_sha256 = read_metadata(dataset_id, root)["content_sha256"]
-    n = len(arrays["rewards"])
-    # The float fields share one row-major block (``packed``: a random 256-batch costs 28 us
-    # instead of 67 us on 1.1M transitions here).
-    block = np.concatenate([arrays[k].reshape(n, -1) for k in FLOAT_KEYS], axis=1, dtype=np.float32)
-    contents = {"transitions": block, **{k: arrays[k] for k in CACHE_FILES[1:]}}
-    final = dataset_path(dataset_id, root) / CACHE_DIR
-    with writing(final, "the transition cache"), staging_dir(final) as tmp:
-        files = {}
-        for key, array in contents.items():
-            np.save(tmp / f"{key}.npy", array)
-            files[key] = {"shape": list(array.shape), "dtype": str(array.dtype),
-                          "sha256": sha256_file(tmp / f"{key}.npy")}
-        manifest = {"format": CACHE_FORMAT, "content_sha256": content_sha256, "files": files}
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    # Hashed as they were written (under the builder's lock): stamp them as verified.
-    text = (final / "manifest.json").read_text()
-    _record_verified(final, _stamp(final, text, [f"{key}.npy" for key in files]))
-
-
-# --- integrity of the transition cache on load -----------------------------------------------
-# Hashing the cache at every load would cost about as much as reading it (a 1.2M-transition
-# Hopper cache is 125 MB, Ant's 1 GB); instead each file's sha256 is checked once and a stamp
-# records the (inode, size, mtime, ctime) it had then. Any write to a file, a copy, or an
-# mtime set back by hand changes the key (ctime cannot be set), and the next load hashes the
-# files again. See benchmarks/bench_load.py for both costs.
-STAMP_FILE = "verified.json"
-_VERIFIED: dict[str, dict] = {}  # cache folder -> stamp, checked in this process (read-only roots)
-
-
-def _file_key(path: Path) -> list[int]:
-    st = path.stat()
-    return [st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
-
-
-def _stamp(folder: Path, manifest_text: str, names: list[str]) -> dict:
-    return {"manifest_sha256": hashlib.sha256(manifest_text.encode()).hexdigest(),
-            "files": {name: _file_key(folder / name) for name in names}}
-
-
-def _record_verified(folder: Path, stamp: dict) -> None:
-    _VERIFIED[str(folder)] = stamp
-    # Best effort: a read-only root keeps the check in this process only.
-    with contextlib.suppress(OSError, DatasetError):
-        atomic_write_text(folder / STAMP_FILE, json.dumps(stamp))
-
-
-def _read_manifest(folder: Path) -> tuple[dict | None, str | None, str]:
-    """(manifest, problem, text): the manifest if it is well formed, else the problem."""
-    try:
-        text = (folder / "manifest.json").read_text()
-        manifest = json.loads(text)
-        files = manifest["files"]
-        for key in CACHE_FILES:
-            spec = files[key]
-            np.dtype(spec["dtype"])
-            if not all(isinstance(d, int) for d in spec["shape"]) or not isinstance(spec["sha256"], str):
-                raise TypeError(f"the entry of {key} is malformed")
-        if set(files) != set(CACHE_FILES):
-            raise KeyError(sorted(set(files) ^ set(CACHE_FILES)))
-    except FileNotFoundError:
-        return None, "missing", ""
-    except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError) as e:
-        return None, f"manifest.json is corrupt ({type(e).__name__}: {e})", ""
-    return manifest, None, text
-
-
-def cache_status(dataset_id: str, check_files: bool = True, root: Path | None = None) -> str | None:
-    """None if the cache matches the dataset, else why not. ``check_files``: also check the
-    files' sha256 (once; then only their stat key, see ``STAMP_FILE``)."""
-    folder = dataset_path(dataset_id, root) / CACHE_DIR
-    manifest, problem, text = _read_manifest(folder)
-    if problem is not None:
-        return problem
-    return _cache_problem(dataset_id, folder, manifest, text, check_files, root)
-
-
-def _cache_problem(dataset_id: str, folder: Path, manifest: dict, text: str, check_files: bool,
-                   root: Path | None) -> str | None:
-    if manifest.get("format") != CACHE_FORMAT:
-        return f"cache format {manifest.get('format')} != {CACHE_FORMAT}"
-    if manifest.get("content_sha256") != read_metadata(dataset_id, root)["content_sha256"]:
-        return "made from other data (checksum differs)"
-    for key, spec in manifest["files"].items():
-        path = folder / f"{key}.npy"
-        if not path.is_file():
-            return f"{path.name} is missing"
-        expected = np.dtype(spec["dtype"]).itemsize * int(np.prod(spec["shape"]))
-        if path.stat().st_size < expected:
-            return f"{path.name} is truncated ({path.stat().st_size} < {expected} bytes)"
-    if not check_files:
-        return None
-    names = [f"{key}.npy" for key in CACHE_FILES]
-    current = _stamp(folder, text, names)
-    if _VERIFIED.get(str(folder)) == current:
-        return None
-    try:
-        recorded = json.loads((folder / STAMP_FILE).read_text())
-    except (OSError, ValueError):
-        recorded = None
-    if recorded == current:
-        _VERIFIED[str(folder)] = current
-        return None
-    for key, spec in manifest["files"].items():
-        if sha256_file(folder / f"{key}.npy") != spec["sha256"]:
-            return f"{key}.npy does not match its sha256 (damaged or edited since it was written)"
-    if _stamp(folder, text, names) == current:  # unchanged while it was hashed
-        _record_verified(folder, current)
-    return None
-
-
-def cache_fix(dataset_id: str, root: Path | None = None) -> str:
-    """How to remake a damaged cache: it is derived from the (verified) Minari files."""
-    return f"The cache is derived data: {_verify_hint(read_metadata(dataset_id, root))}"
-
-
-def load_cache(dataset_id: str, root: Path | None = None) -> dict[str, np.ndarray]:
-    """Memory-map the cache, after checking it (``cache_status``; cheap once verified)."""
-    folder = dataset_path(dataset_id, root) / CACHE_DIR
-    manifest, problem, text = _read_manifest(folder)
-    if problem is None:
-        problem = _cache_problem(dataset_id, folder, manifest, text, True, root)
-    if problem is not None:
-        raise DatasetError(f"{dataset_id} transition cache: {problem}. {cache_fix(dataset_id, root)}")
-    specs = manifest["files"]
-    try:
-        # Plain ndarray views of the maps: indexing a np.memmap subclass costs more per batch.
-        arrays = {key: np.load(folder / f"{key}.npy", mmap_mode="r").view(np.ndarray) for key in CACHE_FILES}
-    except Exception as e:  # noqa: BLE001 - a damaged .npy header raises ValueError, SyntaxError, TokenError...
-        raise DatasetError(f"{folder} is corrupt ({type(e).__name__}: {e}). {cache_fix(dataset_id, root)}") from None
-    for key, array in arrays.items():
-        if list(array.shape) != list(specs[key]["shape"]) or str(array.dtype) != specs[key]["dtype"]:
-            raise DatasetError(f"{folder / key}.npy holds {array.dtype} {array.shape}, its manifest says "
-                               f"{specs[key]['dtype']} {tuple(specs[key]['shape'])}. {cache_fix(dataset_id, root)}")
-    block = arrays.pop("transitions")
-    obs_dim = arrays["initial_observations"].shape[1]
-    return {**arrays, **split_rows(block, obs_dim, block.shape[1] - 2 * obs_dim - 1)}
-
-
-def verify_cache_files(dataset_id: str, root: Path | None = None) -> list[str]:
-    """Hash every cache file against its manifest (whatever the stamp says); returns the problems found."""
-    folder = dataset_path(dataset_id, root) / CACHE_DIR
-    status = cache_status(dataset_id, False, root)
-    if status is not None:
-        return [f"transition cache: {status}"]
-    manifest = json.loads((folder / "manifest.json").read_text())
-    return [f"transition cache: {key}.npy does not match its sha256"
-            for key, spec in manifest["files"].items() if sha256_file(folder / f"{key}.npy") != spec["sha256"]]

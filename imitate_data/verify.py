@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 from imitate_data.progress import progress_bar
 
-from imitate_data import compose, sources, storage
+from imitate_data import compose, sources, storage, transition_cache
 from imitate_data.envs import EnvironmentRefused, check_recorded_env, spec_from_json
 from imitate_data.errors import DatasetError
 from imitate_data.registry import DatasetSizes
@@ -110,7 +110,7 @@ def verify(name: str, sizes: DatasetSizes = DatasetSizes(), progress: bool = Tru
         problems.append(str(e))
     for sid in recipe.split_ids.values():
         try:
-            problems += [f"{sid}: {p}" for p in storage.verify_cache_files(sid)]
+            problems += [f"{sid}: {p}" for p in transition_cache.verify_cache_files(sid)]
         except (DatasetError, ValueError) as e:
             problems.append(f"{sid}: {e}")
     return sorted(set(problems), key=problems.index)

@@ -1,7 +1,8 @@
 """The import graph of both packages, read from the source with ``ast`` (every import statement
 at any depth: inside functions and ``if TYPE_CHECKING:`` too, since each is a dependency): no
-circles, ``imitate_data`` never imports ``agents``, and ``agents`` reads ``imitate_data`` only
-through its face, the names of ``imitate_data.__all__``."""
+circles, ``imitate_data`` never imports ``agents``, and ``agents`` reads ``imitate_data`` through
+its face (the dataset API, ``imitate_data.__all__``) and, by name, the few helpers it shares with the
+zoo's trainer (``SHARED_WITH_AGENTS``)."""
 from __future__ import annotations
 
 import ast
@@ -9,6 +10,18 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("imitate_data", "agents")
+# The modules of imitate_data besides its face that agents may import from, and the names it may
+# take from each: what the learners share with the zoo's trainer, not part of the dataset API.
+SHARED_WITH_AGENTS = {
+    "imitate_data.nn": {"FP32Linear", "LOG_STD_MAX", "LOG_STD_MIN", "TwinQ", "gaussian_log_density", "orthogonal_init",
+                        "tanh_log_det"},
+    "imitate_data.collect": {"episode_returns"},
+    "imitate_data.files": {"TensorFileError", "atomic_file", "atomic_torch_save", "atomic_write_text",
+                           "available_memory", "check_folder", "file_lock", "format_bytes", "load_tensors",
+                           "machine_cores"},
+    "imitate_data.progress": {"progress_bar"},
+    "imitate_data.cli": {"parse_arguments"},
+}
 
 
 def modules() -> dict[str, Path]:
@@ -100,8 +113,8 @@ def test_imitate_data_never_imports_agents():
     assert {name: t for name, t in wrong.items() if t} == {}
 
 
-def test_agents_reads_imitate_data_only_through_its_public_names():
-    public = public_names()
+def test_agents_reads_imitate_data_through_its_public_names_and_the_shared_helpers():
+    allowed = {"imitate_data": public_names(), **SHARED_WITH_AGENTS}
     wrong = []
     for name, targets in graph().items():
         if name.split(".")[0] != "agents":
@@ -109,11 +122,17 @@ def test_agents_reads_imitate_data_only_through_its_public_names():
         for target, names in targets.items():
             if target.split(".")[0] != "imitate_data":
                 continue
-            if target != "imitate_data":
+            if target not in allowed or not names:  # a whole module imported: not a name by name
                 wrong.append(f"{name} imports {target}")
             else:
-                wrong += [f"{name} imports imitate_data.{n}, not in __all__" for n in names if n not in public]
+                wrong += [f"{name} imports {target}.{n}, not allowed" for n in names if n not in allowed[target]]
     assert wrong == []
+
+
+def test_the_face_is_the_dataset_api():
+    """The helpers shared with agents are not re-exported through the face."""
+    shared = set().union(*SHARED_WITH_AGENTS.values())
+    assert sorted(public_names() & shared) == []
 
 
 def test_the_graph_sees_what_it_checks():

@@ -18,7 +18,7 @@ import pytest
 from gymnasium.envs.registration import EnvSpec, WrapperSpec
 
 from helpers import SMALL, box, episodes, make_d4rl, write_minari
-from imitate_data import DatasetError, DatasetSizes, load_dataset, storage
+from imitate_data import DatasetError, DatasetSizes, load_dataset, storage, transition_cache
 from imitate_data.cli import main as data_cli
 from imitate_data.export import export_d4rl, export_minari
 from imitate_data.envs import EnvironmentRefused, make_dataset_env
@@ -251,7 +251,7 @@ def test_relative_and_empty_minari_root(tmp_path, monkeypatch):
 # --- the transition cache is checked where it is used --------------------------------------------
 
 def _cache(split: str = "offline") -> Path:
-    return storage.dataset_path(COMP.split_id(split, SMALL)) / storage.CACHE_DIR
+    return storage.dataset_path(COMP.split_id(split, SMALL)) / transition_cache.CACHE_DIR
 
 
 def _flip(path: Path, offset: int) -> None:
@@ -283,11 +283,11 @@ def test_a_damaged_cache_is_caught_on_load_and_rebuilt(damage, copy_root, small_
 
 def test_a_verified_cache_is_not_hashed_again_until_it_changes(copy_root, monkeypatch):
     load_dataset("hopper-random+expert", sizes=SMALL, build=False)  # the copy: new inodes, so hashed once
-    assert (_cache() / storage.STAMP_FILE).is_file()
+    assert (_cache() / transition_cache.STAMP_FILE).is_file()
     hashed = []
     real = storage.sha256_file
     monkeypatch.setattr(storage, "sha256_file", lambda p: hashed.append(Path(p).name) or real(p))
-    storage._VERIFIED.clear()  # as a new process: only the stamp on disk
+    transition_cache._VERIFIED.clear()  # as a new process: only the stamp on disk
     load_dataset("hopper-random+expert", sizes=SMALL, build=False)
     assert hashed == []
     # A write that restores the mtime by hand still changes the ctime: the next load hashes again.
@@ -761,7 +761,8 @@ def test_a_read_only_root_is_a_clear_error(fresh_root, monkeypatch):
 
 def test_options_that_multiply_processes_are_bounded_by_the_cores(fresh_root, capsys):
     from agents.cli import main as train_cli
-    from imitate_data import build_dataset, machine_cores
+    from imitate_data import build_dataset
+    from imitate_data.files import machine_cores
 
     too_many = machine_cores() + 1
     assert data_cli(["build", "hopper-random+expert", "--sizes", SIZES, "--jobs", "100000", "--quiet"]) == 2
@@ -990,7 +991,7 @@ def test_a_split_copied_without_its_sources_names_the_export_that_stands_alone(c
 
 def test_a_damaged_cache_of_a_d4rl_import_is_repaired_by_the_command_verify_prints(fresh_root, tmp_path, capsys):
     ds = _imported("d4rl", tmp_path)
-    _flip(storage.dataset_path(ds.minari_ids["expert"]) / storage.CACHE_DIR / "transitions.npy", 200)
+    _flip(storage.dataset_path(ds.minari_ids["expert"]) / transition_cache.CACHE_DIR / "transitions.npy", 200)
     assert data_cli(["verify", "hopper-random+expert", "--source", "d4rl", "--sizes", SIZES, "--quiet"]) == 1
     printed = capsys.readouterr().out
     assert "--file expert=" in printed and "--file random=" in printed  # the files it was imported from

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import difflib
 
-from imitate_data.registry import VERSION, Composition, InputTypeError, check_name, parse_name
+from imitate_data.registry import Composition, InputTypeError, normalise_name, registered
 from imitate_data.sources.base import Inputs, Plan, Source
 from imitate_data.sources.d4rl import D4RLSource
 from imitate_data.sources.minari import MinariSource
@@ -26,17 +26,18 @@ def get(name: object) -> Source:
     return SOURCES[name]
 
 
-def composition(name: str, source: Source) -> Composition:
+def composition(name: object, source: Source) -> Composition:
     """The composition ``name`` names for ``source``: one of the registry's, or one of the names
-    of the source's own (Minari's robotics compositions); a name of another source's says which."""
-    base = check_name(name).strip().removesuffix(f"-v{VERSION}")
+    of the source's own (Minari's robotics compositions); a name of another source's says which.
+    Every name a user gives comes in here, and is checked and normalised once (``normalise_name``)."""
+    base = normalise_name(name)
     for owner in SOURCES.values():
         if base in owner.compositions:
             if owner is not source:
                 raise ValueError(f"{base} is a {owner.compositions_note}: use source={owner.name!r}.")
             return owner.compositions[base]
     try:
-        return parse_name(name)
+        return registered(base)
     except ValueError as e:
         for owner in SOURCES.values():
             if close := difflib.get_close_matches(base, owner.compositions, n=3, cutoff=0.6):

@@ -32,7 +32,7 @@ from imitate_data.registry import D4RL_REF_SCORES, LEVELS, Composition, env_id
 from imitate_data.sources.base import Inputs
 from imitate_data.sources.imported import (NO_SEED, Imported, ImportedSource, ImportPlan, Input, as_flags,
                                            check_finite, check_inside, check_shape)
-from imitate_data.storage import EnvSpaces
+from imitate_data.minari_writer import EnvSpaces
 
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
 D4RL_DIR_ENV = "IMITATE_DATA_D4RL_DIR"

@@ -21,17 +21,17 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from imitate_data import compose, storage
+from imitate_data import compose, minari_writer, storage
 from imitate_data.collect import WorkerPool
 from imitate_data.compose import SplitRecipe
 from imitate_data.envs import check_recorded_env, make_dataset_env
 from imitate_data.episode import Episode
 from imitate_data.errors import DatasetError
 from imitate_data.files import sha256_file
-from imitate_data.registry import (D4RL_REF_SCORES, NAMESPACE, VERSION, Composition, DatasetSizes, env_id, parse_name,
-                                   sizes_argument)
+from imitate_data.registry import (D4RL_REF_SCORES, NAMESPACE, VERSION, Composition, DatasetSizes, env_id,
+                                   normalise_name, registered, sizes_argument)
 from imitate_data.sources.base import Inputs, Plan, checked_scores, package_version, source_problem
-from imitate_data.storage import EnvSpaces
+from imitate_data.minari_writer import EnvSpaces
 
 FORMAT = 0  # of imported sources; another value makes them stale
 NO_SEED = -1  # episode seed attribute when the source recorded none
@@ -313,10 +313,10 @@ class ImportedSource:
                                      "inputs": [_fingerprint(path) for path in plan.inputs[level].files],
                                      **imported.notes},
                 }
-                storage.write_minari_dataset(plan.source_ids[level], imported.spaces, metadata,
+                minari_writer.write_minari_dataset(plan.source_ids[level], imported.spaces, metadata,
                                              episodes=imported.episodes,
                                              sources=[plan.tag(level)] * len(imported.episodes))
-            spaces = storage.spaces_of(expert_id)
+            spaces = minari_writer.spaces_of(expert_id)
             inputs = {level: [f["sha256"] for f in storage.read_metadata(sid)["imitate_data"]["inputs"]]
                       for level, sid in plan.source_ids.items()}
             compose.compose_splits(
@@ -345,8 +345,8 @@ class ImportedSource:
 
     def own_composition(self, name: str) -> Composition:
         """A composition name recorded in this source's data (its own names, or the registry's)."""
-        base = name.strip().removesuffix(f"-v{VERSION}")
-        return self.compositions[base] if base in self.compositions else parse_name(name)
+        base = normalise_name(name)
+        return self.compositions[base] if base in self.compositions else registered(base)
 
     def found(self, broken: list[str]) -> list[ImportPlan]:
         """The plan of every import of this source in the Minari root, one metadata read each; an

@@ -29,7 +29,7 @@ from imitate_data.registry import Composition, DatasetSizes, env_id
 from imitate_data.sources.base import Inputs, random_policy_return
 from imitate_data.sources.imported import (NO_SEED, Imported, ImportedSource, ImportPlan, Input, as_flags,
                                            check_finite, check_inside, check_shape)
-from imitate_data.storage import EnvSpaces
+from imitate_data.minari_writer import EnvSpaces
 
 if TYPE_CHECKING:
     from minari import MinariDataset

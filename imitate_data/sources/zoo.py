@@ -19,7 +19,7 @@ from dataclasses import asdict
 
 import gymnasium as gym
 
-from imitate_data import compose, experts, goals, policies, storage
+from imitate_data import compose, experts, goals, minari_writer, policies, storage
 from imitate_data.collect import Outcome, WorkerPool, base_seed, collect, evaluate
 from imitate_data.compose import SplitRecipe
 from imitate_data.errors import DatasetError
@@ -27,7 +27,7 @@ from imitate_data.registry import (D4RL_REF_SCORES, MAX_EPISODE_STEPS, Compositi
                                    list_datasets, parse_name, sizes_argument, source_id)
 from imitate_data.sources.base import (Inputs, Plan, checked_scores, package_version, random_policy_outcome,
                                        software_versions, source_problem)
-from imitate_data.storage import EnvLike
+from imitate_data.minari_writer import EnvLike
 
 FORMAT = 0
 LEVEL_ALGORITHMS = {
@@ -198,7 +198,7 @@ def _common_metadata(task: str, sizes: DatasetSizes, ref: dict[str, float]) -> d
 
 
 def _provenance(task: str, sizes: DatasetSizes, spaces: EnvLike, **extra) -> dict:
-    layout = storage.observation_layout(spaces.observation_space)
+    layout = minari_writer.observation_layout(spaces.observation_space)
     return {"format": FORMAT, "package_version": package_version(), "software": software_versions(), "task": task,
             "env_id": env_id(task), "sizes": asdict(sizes), "zoo": _zoo_hashes(task),
             **({"observation_layout": layout} if layout is not None else {}), **extra}
@@ -229,7 +229,7 @@ def _record_source(task: str, level: str, sizes: DatasetSizes, zoo: dict[str, po
                                     policy_sha256=policies.policy_hash(task, level),
                                     **({"success_rate": success} if success is not None else {})),
     }
-    storage.write_minari_dataset(sid, spaces, metadata, episodes=episodes, sources=[level] * len(episodes))
+    minari_writer.write_minari_dataset(sid, spaces, metadata, episodes=episodes, sources=[level] * len(episodes))
 
 
 class ZooSource:

@@ -45,7 +45,7 @@ from tqdm import tqdm
 
 from agents.loop import Learner
 from agents.sweep import Run, restore
-from imitate_data import atomic_file
+from imitate_data.files import atomic_file
 
 RESULTS = Path(__file__).resolve().parents[2] / "results"
 EPISODE_STEP_BANDS = ((0, 50), (50, 200), (200, 1000))  # the start, where random and expert states overlap

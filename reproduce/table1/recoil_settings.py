@@ -39,7 +39,8 @@ from tqdm import tqdm
 from agents.loop import Learner
 from agents.recoil import RULE_ORDER, ReCOIL, critic_not_finite, judge_critic_run
 from agents.sweep import write_json
-from imitate_data import atomic_torch_save, list_datasets, load_dataset
+from imitate_data import list_datasets, load_dataset
+from imitate_data.files import atomic_torch_save
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "results" / "recoil_settings"

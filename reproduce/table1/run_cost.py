@@ -39,7 +39,8 @@ from tqdm import tqdm
 
 from agents.loop import Learner, policy_action
 from agents.table import load_results
-from imitate_data import atomic_file, load_dataset
+from imitate_data import load_dataset
+from imitate_data.files import atomic_file
 
 RESULTS = Path(__file__).resolve().parents[2] / "results"
 EVALUATION_EPISODES = 10 * 10 + 50  # ten periodic evaluations of 10 episodes, one final of 50

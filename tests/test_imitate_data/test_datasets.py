@@ -16,7 +16,7 @@ import pytest
 from helpers import SMALL
 import imitate_data
 from imitate_data import DatasetError, DatasetSizes, list_datasets, load_dataset
-from imitate_data import storage
+from imitate_data import minari_writer, storage, transition_cache
 from imitate_data.sources import zoo
 from imitate_data.registry import COMPOSITIONS, parse_name, source_id
 from imitate_data.transitions import BATCH_KEYS
@@ -152,7 +152,7 @@ def test_a_split_copied_without_its_sources_names_them_and_the_fix(small_dataset
 
         ImitationDataset(**{**small_dataset.__dict__}).minari_datasets()
     with pytest.raises(DatasetError, match=f"{offline} links to the episodes of {sources[0]}, {sources[1]}, which"):
-        storage.flatten(offline)  # what a rebuild of its cache, or an export, reads
+        transition_cache.flatten(offline)  # what a rebuild of its cache, or an export, reads
     assert any(p.startswith(f"{offline} links to the episodes of") for p in verify("hopper-random+expert", SMALL))
 
 
@@ -242,7 +242,7 @@ def test_same_seed_same_bytes(small_dataset, fresh_root):
 def _files(root) -> dict[str, bytes]:
     """Every file of the datasets under ``root`` (the verified stamps hold inode numbers: left out)."""
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name not in (".lock", storage.STAMP_FILE)}
+            if p.is_file() and p.name not in (".lock", transition_cache.STAMP_FILE)}
 
 
 def test_a_build_in_two_processes_gives_the_same_bytes(small_dataset, fresh_root, isolated):
@@ -284,7 +284,7 @@ def _flatten_through_h5py(sid: str, monkeypatch) -> dict[str, np.ndarray]:
 
     with monkeypatch.context() as m:
         m.setattr(hdf5_direct.EpisodeReader, "episode", unsupported)
-        return storage.flatten(sid)
+        return transition_cache.flatten(sid)
 
 
 def _assert_same_arrays(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
@@ -296,12 +296,12 @@ def _assert_same_arrays(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> N
 
 def test_the_direct_reader_gives_what_h5py_gives(small_dataset, monkeypatch):
     for sid in small_dataset.minari_ids.values():
-        _assert_same_arrays(storage.flatten(sid), _flatten_through_h5py(sid, monkeypatch))
+        _assert_same_arrays(transition_cache.flatten(sid), _flatten_through_h5py(sid, monkeypatch))
 
 
 def test_a_layout_the_direct_reader_does_not_know_is_read_through_h5py(private_copy, monkeypatch):
     sid = parse_name("hopper-random+expert").split_id("expert", SMALL)
-    before = storage.flatten(sid)
+    before = transition_cache.flatten(sid)
     with h5py.File(storage.dataset_path(sid) / "data" / "main_data.hdf5", "r+") as f:
         for i in range(len(f)):
             group = f[f"episode_{i}"]
@@ -309,7 +309,7 @@ def test_a_layout_the_direct_reader_does_not_know_is_read_through_h5py(private_c
                 data = group[key][()]
                 del group[key]
                 group.create_dataset(key, data=data, chunks=True, compression="gzip")
-    _assert_same_arrays(storage.flatten(sid), before)
+    _assert_same_arrays(transition_cache.flatten(sid), before)
 
 
 def test_small_build_never_loads_under_canonical_name(small_dataset):
@@ -319,7 +319,7 @@ def test_small_build_never_loads_under_canonical_name(small_dataset):
 
 def test_interrupted_build_leaves_nothing_that_loads(fresh_root, monkeypatch):
     calls = {"n": 0}
-    real = storage.write_minari_dataset
+    real = minari_writer.write_minari_dataset
 
     def dies_during_second_write(*args, **kwargs):
         calls["n"] += 1
@@ -387,7 +387,7 @@ def test_nan_in_data_is_an_error_not_a_result(private_copy):
     sid = source_id("hopper", "random", SMALL)
     with h5py.File(storage.dataset_path(sid) / "data" / "main_data.hdf5", "r+") as f:
         f["episode_2/observations"][1, 0] = np.nan
-    shutil.rmtree(storage.dataset_path(comp.split_id("offline", SMALL)) / storage.CACHE_DIR)
+    shutil.rmtree(storage.dataset_path(comp.split_id("offline", SMALL)) / transition_cache.CACHE_DIR)
     with pytest.raises(DatasetError, match="observations holds NaN or inf"):
         load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
     assert any("NaN" in p for p in verify("hopper-random+expert", SMALL, progress=False))
@@ -395,7 +395,7 @@ def test_nan_in_data_is_an_error_not_a_result(private_copy):
 
 def test_truncated_cache_is_detected(private_copy):
     comp = parse_name("hopper-random+expert")
-    cache = storage.dataset_path(comp.split_id("offline", SMALL)) / storage.CACHE_DIR / "transitions.npy"
+    cache = storage.dataset_path(comp.split_id("offline", SMALL)) / transition_cache.CACHE_DIR / "transitions.npy"
     with open(cache, "r+b") as f:
         f.truncate(cache.stat().st_size // 2)
     with pytest.raises(DatasetError, match="transitions.npy is truncated"):

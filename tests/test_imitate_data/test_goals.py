@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("gymnasium_robotics")
 
 from imitate_data import DatasetSizes, NormalizedScore, build_dataset, goals, list_datasets, load_dataset  # noqa: E402
-from imitate_data import storage  # noqa: E402
+from imitate_data import storage, transition_cache  # noqa: E402
 from imitate_data.cli import main as cli  # noqa: E402
 from imitate_data.registry import GOAL_TASKS, PROTOCOL_OFFLINE_STEPS, TASKS, parse_name  # noqa: E402
 from imitate_data.verify import verify  # noqa: E402
@@ -103,7 +103,7 @@ def test_a_standalone_export_keeps_the_dict_and_the_outcomes(goal_datasets):
         outcomes = [[(a["sha256"], storage.recorded_success(a)) for a in storage.episode_attrs(i)]
                     for i in (sid, ds.minari_ids[split])]
         assert outcomes[0] == outcomes[1] and any(s is not None for _, s in outcomes[0])
-        np.testing.assert_array_equal(storage.flatten(sid)["observations"], getattr(ds, split).observations)
+        np.testing.assert_array_equal(transition_cache.flatten(sid)["observations"], getattr(ds, split).observations)
 
 
 def test_verify_passes(goal_datasets):
@@ -113,7 +113,7 @@ def test_verify_passes(goal_datasets):
 
 def _files(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name not in (".lock", storage.STAMP_FILE)}
+            if p.is_file() and p.name not in (".lock", transition_cache.STAMP_FILE)}
 
 
 def test_two_builds_are_byte_identical(goal_datasets, isolated, fresh_root):

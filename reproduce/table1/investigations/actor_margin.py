@@ -27,7 +27,7 @@ import torch
 from tqdm import tqdm
 
 from agents.sweep import FINAL_SEED_BASE, Run, restore
-from imitate_data import atomic_write_text
+from imitate_data.files import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parents[3] / "results"
 SCALES = (0.0, 0.003, 0.01, 0.03, 0.1)

@@ -30,7 +30,8 @@ from tqdm import tqdm
 
 from agents.loop import Learner
 from agents.sweep import Run, trained_learner, trained_state
-from imitate_data import atomic_write_text, load_dataset
+from imitate_data import load_dataset
+from imitate_data.files import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parents[3] / "results"
 MODES = ("full", "frozen")
