@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
 from pathlib import Path
 
@@ -10,8 +9,10 @@ import torch
 
 from agents import ALGORITHMS, train
 from agents.checkpoint import check_flags
-from agents.loop import PRECISIONS, resolve_precision
-from agents.table import PROTOCOL_STEPS, cell_comparison
+from agents.campaign.cells import cell_comparison
+from agents.campaign.protocol import PROTOCOL_STEPS
+from agents.options import options_of
+from agents.precision import PRECISIONS, resolve_precision
 from imitate_data import DatasetError, DatasetSizes, EnvironmentUnavailable, load_dataset
 from imitate_data.cli import parse_arguments
 from imitate_data.files import machine_cores
@@ -19,23 +20,6 @@ from imitate_data.files import machine_cores
 
 # The committed Table 1 results of a clone of the repository (absent from an installed wheel).
 TABLE1_RESULTS = Path(__file__).resolve().parents[1] / "results" / "runs"
-
-
-def options_of(items: list[str]) -> dict:
-    """``--set KEY=VALUE`` items -> options (Python literals, else plain strings); a key given
-    twice is an error (which value was meant cannot be known)."""
-    options = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set {item!r}: use KEY=VALUE")
-        if key in options:
-            raise ValueError(f"--set: {key} is given twice ({options[key]!r} and {value!r}); give each option once.")
-        try:
-            options[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            options[key] = value  # a plain string, e.g. divergence=reverse_kl
-    return options
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,7 +10,6 @@ an uninterrupted run exactly.
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import difflib
 import re
@@ -20,102 +19,27 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from imitate_data.progress import progress_bar
 
 from agents import checkpoint as checkpoints
 from agents.algorithm import Algorithm
-from agents.bf16 import emulated_bf16_gemms
 from agents.compile import compile_losses
 from agents.data import TrainingData, prepare
+from agents.logs import LOGS, TensorBoardLog, plot_curve, write_csv_log
 from agents.options import check_options, check_run_arguments, sizing_options
+from agents.precision import resolve_precision, update_precision
 from agents.registry import ALGORITHMS
-from imitate_data import Composition, DatasetSizes, ImitationDataset, list_datasets, parse_dataset_name
+from imitate_data import Composition, ImitationDataset
 from imitate_data.collect import episode_returns
-from imitate_data.files import atomic_file, atomic_torch_save, available_memory, format_bytes
+from imitate_data.files import atomic_torch_save, available_memory, format_bytes
+from imitate_data.progress import progress_bar
 
 EVAL_SEED_BASE = 10_000
-
-
-PRECISIONS = ("fp32", "bf16", "auto")
-
-
-def native_bf16(device: str = "cpu") -> bool:
-    """Whether ``device`` runs bf16 matmuls in hardware kernels: on a CPU, oneDNN's bf16 path
-    (AVX-512 or AMX). Without it, bf16 updates run with emulated products (``agents.bf16``)."""
-    kind = device.split(":")[0]
-    if kind == "cuda":
-        return torch.cuda.is_bf16_supported()
-    return kind == "cpu" and torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
-
-
-def resolve_precision(precision: str, device: str = "cpu") -> str:
-    """``precision`` itself, or for ``"auto"`` bf16 where ``device`` has native bf16, else fp32
-    (emulated bf16 costs a little more than fp32: ``benchmarks/bench_precision.py``)."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {precision!r}")
-    if precision == "auto":
-        return "bf16" if native_bf16(device) else "fp32"
-    return precision
-
-
-def update_precision(device: str, precision: str) -> contextlib.AbstractContextManager:
-    """The context of one update: bf16 autocast for ``precision="bf16"``, without autocast's
-    weight-cast cache. An update steps a network and may use it again (ReCOIL's V after its
-    step), and the cache would serve the pre-step bf16 weights until the region ends. Compiled
-    losses cast inside their graphs, so their results are the same either way. On a CPU without
-    native bf16 the products inside are emulated (``agents.bf16``): autocast's reference kernels
-    there took 14-19x fp32's time."""
-    if precision != "bf16":
-        return contextlib.nullcontext()
-    kind = device.split(":")[0]
-    autocast = torch.autocast(kind, dtype=torch.bfloat16, cache_enabled=False)
-    if kind != "cpu" or native_bf16(device):
-        return autocast
-    return _Both(emulated_bf16_gemms(), autocast)
-
-
-class _Both:
-    """Two reusable contexts entered as one, reusable too (a generator context is not)."""
-
-    def __init__(self, outer: contextlib.AbstractContextManager, inner: contextlib.AbstractContextManager):
-        self.outer, self.inner = outer, inner
-
-    def __enter__(self) -> None:
-        self.outer.__enter__()
-        try:
-            self.inner.__enter__()
-        except BaseException:
-            self.outer.__exit__(None, None, None)
-            raise
-
-    def __exit__(self, *exc) -> None:
-        try:
-            self.inner.__exit__(*exc)
-        finally:
-            self.outer.__exit__(*exc)
 
 
 def resolved_config(algorithm: type[Algorithm], composition: Composition, options: dict) -> object:
     """The config a run of ``algorithm`` on ``composition``'s dataset trains with: the dataclass
     defaults, then the algorithm's defaults for that dataset, then the user's ``options``."""
     return make_config(algorithm, {**algorithm.dataset_defaults(composition.task, composition.name), **options})
-
-
-def expert_split_twins(algorithm: type[Algorithm], dataset: str, options: dict,
-                       sizes: DatasetSizes = DatasetSizes()) -> list[str]:
-    """The other datasets on which a run of ``algorithm`` with ``options`` trains and is evaluated
-    as on ``dataset``, so that one run's result stands for the others': with its config there
-    the algorithm reads the expert split only (``Algorithm.reads_offline``), the datasets' expert
-    splits have one origin (``Composition.expert_split_origin``: a task's compositions, which
-    share its environment and reference scores too), and the config is the same on each."""
-    composition = parse_dataset_name(dataset)
-    config = resolved_config(algorithm, composition, options)
-    if algorithm.reads_offline(config):
-        return []
-    origin = composition.expert_split_origin(sizes)
-    return [name for name in list_datasets() if name != composition.name
-            and parse_dataset_name(name).expert_split_origin(sizes) == origin
-            and resolved_config(algorithm, parse_dataset_name(name), options) == config]
 
 
 def make_config(algorithm: type[Algorithm], options: dict) -> object:
@@ -245,83 +169,6 @@ class Learner:
         return evaluate(self.algorithm, self.data, self.dataset, episodes, seed_base)
 
 
-def _plot(history: list[dict], path: Path, title: str, diagnostics: tuple[str, ...] = ()) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2 if diagnostics else 1, figsize=(10 if diagnostics else 5, 3.2), squeeze=False)
-    steps = [row["step"] for row in history]
-    ax = axes[0, 0]
-    ax.plot(steps, [row["normalized_score"] for row in history], marker="o")
-    ax.set_xlabel("gradient steps")
-    ax.set_ylabel("normalized score")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    if diagnostics:  # last update's values at each evaluation; symlog: Q near 200, weights near 0
-        ax = axes[0, 1]
-        for key in diagnostics:
-            ax.plot(steps, [row[key] for row in history], marker=".", label=key)
-        ax.set_yscale("symlog", linthresh=1.0)
-        ax.set_xlabel("gradient steps")
-        ax.set_title("value diagnostics (last batch)", fontsize=9)
-        ax.legend(fontsize=7)
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    with atomic_file(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
-
-
-def _write_log(history: list[dict], path: Path) -> None:
-    with atomic_file(path) as tmp, open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, list(history[0]))
-        writer.writeheader()
-        writer.writerows(history)
-
-
-class TensorBoardLog:
-    """Every scalar of the history's rows as TensorBoard events in ``<run>/tensorboard/``: tags
-    ``eval/`` (returns, scores), ``diagnostics/`` (the algorithm's value diagnostics) and
-    ``train/`` (losses and the rest of the last update's logs), at the row's step."""
-
-    FOLDER = "tensorboard"
-    EVAL_KEYS = ("return_mean", "return_std", "normalized_score", "d4rl_normalized_score")
-
-    @staticmethod
-    def writer_class() -> type:
-        """torch's ``SummaryWriter``, or one line naming the extra that installs TensorBoard."""
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError as e:
-            raise ImportError(f"log='tensorboard' needs tensorboard, which is not installed ({e}): pip install "
-                              "'imitate-data[tensorboard]'.") from None
-        return SummaryWriter
-
-    def __init__(self, out: Path, diagnostics: tuple[str, ...], resume_step: int | None):
-        # A resumed run hides what a killed one wrote after its checkpoint (its rows are written again).
-        purge = None if resume_step is None else resume_step + 1
-        self.writer = self.writer_class()(log_dir=str(out / self.FOLDER), purge_step=purge)
-        self.diagnostics = diagnostics
-
-    def tag(self, key: str) -> str:
-        group = "eval" if key in self.EVAL_KEYS else "diagnostics" if key in self.diagnostics else "train"
-        return f"{group}/{key}"
-
-    def write(self, row: dict) -> None:
-        for key, value in row.items():
-            if key != "step":
-                self.writer.add_scalar(self.tag(key), value, row["step"])
-        self.writer.flush()  # readable at once, and nothing of an evaluation is lost to a kill after it
-
-    def close(self) -> None:
-        self.writer.close()
-
-
-LOGS = ("csv", "tensorboard")
-
-
 def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, eval_every: int = 5000,
           eval_episodes: int = 10, out_dir: str | Path | None = None, resume: bool = False,
           progress: bool = True, device: str = "cpu", precision: str = "fp32", compile: bool = False,
@@ -345,74 +192,95 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
     ``log="tensorboard"`` also writes every logged scalar as TensorBoard events in
     ``<out_dir>/tensorboard/`` (extra ``tensorboard``); ``log.csv`` and ``curve.png`` are written
     either way."""
-    algorithm_class(name)
-    precision = resolve_precision(precision, device)
-    check_run_arguments(steps=steps, seed=seed, eval_every=eval_every, eval_episodes=eval_episodes)
-    if log not in LOGS:
-        raise ValueError(f"log must be one of {', '.join(map(repr, LOGS))}, got {log!r}")
-    if log == "tensorboard" and out_dir is None:
-        raise ValueError("log='tensorboard' writes into the run folder: pass out_dir (imitate-train --out).")
-    if log == "tensorboard":
-        TensorBoardLog.writer_class()  # a missing library fails before anything is written
     out = Path(out_dir) if out_dir is not None else None
+    precision = _check_train_arguments(name, out, precision, device, log=log, steps=steps, seed=seed,
+                                       eval_every=eval_every, eval_episodes=eval_episodes)
     # Held from before anything is read or written there to the last checkpoint: a second run
     # into the folder is refused at once, not mixed with this one.
     with checkpoints.holding(out) if out is not None else contextlib.nullcontext():
         learner = Learner.build(name, dataset, steps=steps, seed=seed, device=device, precision=precision, **options)
-        algorithm, cfg = learner.algorithm, learner.config
-        history: list[dict] = []
-        step = 0
         checkpoint = out / "checkpoint.pt" if out else None
         if out is not None:
             checkpoints.prepare_out(out, resume, overwrite)
-        if resume:
-            if checkpoint is None:
-                raise FileNotFoundError(f"resume=True but there is no checkpoint at {checkpoint}")
-            state = checkpoints.load(checkpoint, device)
-            checkpoints.check_dataset(checkpoint, state, dataset)
-            if (state["name"], state["config"], state["seed"], state["precision"], state["compile"]) != (
-                    name, dataclasses.asdict(cfg), seed, precision, compile):
-                raise ValueError(f"{checkpoint} is from another run ({state['name']}, seed {state['seed']}, "
-                                 f"{state['precision']}, compile={state['compile']}, {state['config']}); "
-                                 f"not resuming it with these options.")
-            algorithm.load_state_dict(state["algorithm"])
-            learner.generator.set_state(state["generator"])
-            torch.set_rng_state(state["torch_rng"])
-            step, history = state["step"], state["history"]
+        step, history = _resume(learner, checkpoint, compile) if resume else (0, [])
         if compile:
             learner.compile()
-        board = None
-        if log == "tensorboard":
-            if not resume:  # events of a run killed before its first evaluation (prepare_out kept nothing else)
-                shutil.rmtree(out / TensorBoardLog.FOLDER, ignore_errors=True)
-            board = TensorBoardLog(out, algorithm.diagnostics, step if resume else None)
-
-        logs: dict[str, torch.Tensor] = {}
+        board = _tensorboard(out, learner, step if resume else None) if log == "tensorboard" else None
         bar = progress_bar(total=steps, initial=step, desc=f"{name} on {dataset.name}", disable=not progress,
-                   dynamic_ncols=True)
+                           dynamic_ncols=True)
         while step < steps:
             logs = learner.update()
             step += 1
             bar.update(1)
             if step % eval_every == 0 or step == steps:
-                returns = learner.evaluate(eval_episodes)
-                row = {"step": step, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                       "normalized_score": float(dataset.normalize_score(returns.mean())),
-                       "d4rl_normalized_score": float(dataset.d4rl_normalize_score(returns.mean())),
-                       **{k: float(v) for k, v in logs.items()}}
-                history.append(row)
-                bar.set_postfix(score=f"{row['normalized_score']:.1f}")
+                history.append(_evaluation_row(learner, step, eval_episodes, logs))
+                bar.set_postfix(score=f"{history[-1]['normalized_score']:.1f}")
                 if board is not None:
-                    board.write(row)
+                    board.write(history[-1])
                 if out is not None:
-                    _write_log(history, out / "log.csv")
-                    _plot(history, out / "curve.png", f"{name} on {dataset.name} (seed {seed})", algorithm.diagnostics)
-                    atomic_torch_save(checkpoints.with_integrity(
-                        {"name": name, "config": dataclasses.asdict(cfg), "seed": seed,
-                         "precision": precision, "compile": compile, "step": step,
-                         "algorithm": algorithm.state_dict(), "generator": learner.generator.get_state(),
-                         "torch_rng": torch.get_rng_state(), "history": history}, dataset), checkpoint)
+                    _save(learner, out, history, step, compile)
         bar.close()
         if board is not None:
             board.close()
         return history
+
+
+def _check_train_arguments(name: str, out: Path | None, precision: str, device: str, *, log: str,
+                           **run_arguments) -> str:
+    """``train``'s arguments checked before anything is built, read or written; the precision it
+    takes (``"auto"`` resolved)."""
+    algorithm_class(name)
+    precision = resolve_precision(precision, device)
+    check_run_arguments(**run_arguments)
+    if log not in LOGS:
+        raise ValueError(f"log must be one of {', '.join(map(repr, LOGS))}, got {log!r}")
+    if log == "tensorboard" and out is None:
+        raise ValueError("log='tensorboard' writes into the run folder: pass out_dir (imitate-train --out).")
+    if log == "tensorboard":
+        TensorBoardLog.writer_class()  # a missing library fails before anything is written
+    return precision
+
+
+def _resume(learner: Learner, checkpoint: Path | None, compile: bool) -> tuple[int, list[dict]]:
+    """The learner set to its run's checkpoint (which must be this run's); its step and history."""
+    if checkpoint is None:
+        raise FileNotFoundError(f"resume=True but there is no checkpoint at {checkpoint}")
+    state = checkpoints.load(checkpoint, learner.device)
+    checkpoints.check_dataset(checkpoint, state, learner.dataset)
+    if (state["name"], state["config"], state["seed"], state["precision"], state["compile"]) != (
+            learner.name, dataclasses.asdict(learner.config), learner.seed, learner.precision, compile):
+        raise ValueError(f"{checkpoint} is from another run ({state['name']}, seed {state['seed']}, "
+                         f"{state['precision']}, compile={state['compile']}, {state['config']}); "
+                         f"not resuming it with these options.")
+    learner.algorithm.load_state_dict(state["algorithm"])
+    learner.generator.set_state(state["generator"])
+    torch.set_rng_state(state["torch_rng"])
+    return state["step"], state["history"]
+
+
+def _tensorboard(out: Path, learner: Learner, resume_step: int | None) -> TensorBoardLog:
+    if resume_step is None:  # events of a run killed before its first evaluation (prepare_out kept nothing else)
+        shutil.rmtree(out / TensorBoardLog.FOLDER, ignore_errors=True)
+    return TensorBoardLog(out, learner.algorithm.diagnostics, resume_step)
+
+
+def _evaluation_row(learner: Learner, step: int, episodes: int, logs: dict[str, torch.Tensor]) -> dict:
+    """A history row: the evaluation's returns and scores, and the last update's logs."""
+    returns, dataset = learner.evaluate(episodes), learner.dataset
+    return {"step": step, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
+            "normalized_score": float(dataset.normalize_score(returns.mean())),
+            "d4rl_normalized_score": float(dataset.d4rl_normalize_score(returns.mean())),
+            **{k: float(v) for k, v in logs.items()}}
+
+
+def _save(learner: Learner, out: Path, history: list[dict], step: int, compile: bool) -> None:
+    """The run folder at an evaluation: log.csv, curve.png and the checkpoint (everything a resume needs)."""
+    algorithm, dataset = learner.algorithm, learner.dataset
+    write_csv_log(history, out / "log.csv")
+    plot_curve(history, out / "curve.png", f"{learner.name} on {dataset.name} (seed {learner.seed})",
+               algorithm.diagnostics)
+    atomic_torch_save(checkpoints.with_integrity(
+        {"name": learner.name, "config": dataclasses.asdict(learner.config), "seed": learner.seed,
+         "precision": learner.precision, "compile": compile, "step": step,
+         "algorithm": algorithm.state_dict(), "generator": learner.generator.get_state(),
+         "torch_rng": torch.get_rng_state(), "history": history}, dataset), out / "checkpoint.pt")

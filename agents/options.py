@@ -14,6 +14,7 @@ Every int and float field of a registered algorithm's Config is declared so
 """
 from __future__ import annotations
 
+import ast
 import dataclasses
 import math
 import numbers
@@ -150,3 +151,20 @@ def check_run_arguments(*, steps, seed, eval_every, eval_episodes) -> None:
     if steps // eval_every > 100_000:
         raise ValueError(f"steps={steps} with eval_every={eval_every} would evaluate {steps // eval_every} times "
                          "(at most 100000): evaluate less often.")
+
+
+def options_of(items: list[str]) -> dict:
+    """``--set KEY=VALUE`` items -> options (Python literals, else plain strings); a key given
+    twice is an error (which value was meant cannot be known)."""
+    options = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: use KEY=VALUE")
+        if key in options:
+            raise ValueError(f"--set: {key} is given twice ({options[key]!r} and {value!r}); give each option once.")
+        try:
+            options[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            options[key] = value  # a plain string, e.g. divergence=reverse_kl
+    return options

@@ -7,7 +7,8 @@ from agents.iqlearn import IQLearn
 from agents.ivlearn import IVLearn
 from agents.oril import ORIL
 from agents.rce import RCE
-from agents.recoil import ReCOIL, ReCOILEq15
+from agents.recoil import ReCOIL
+from agents.recoil_eq15 import ReCOILEq15
 from agents.smodice import SMODICE
 
 ALGORITHMS: dict[str, type[Algorithm]] = {

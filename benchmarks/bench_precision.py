@@ -17,7 +17,8 @@ import time
 
 import torch
 
-from agents.loop import Learner, native_bf16
+from agents.loop import Learner
+from agents.precision import native_bf16
 from imitate_data import load_dataset
 
 

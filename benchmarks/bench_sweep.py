@@ -39,7 +39,8 @@ def main() -> None:
     import ray
     import torch
 
-    from agents.sweep import plan, run_in_process, run_sweep
+    from agents.campaign.cli import plan
+    from agents.campaign.sweep import run_in_process, run_sweep
     from imitate_data import load_dataset
 
     load_dataset("hopper-random+expert", sizes=SMALL, progress=False)

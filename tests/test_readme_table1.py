@@ -6,8 +6,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from agents.table import (FINDINGS, _mean_std, cell_dataset, final_score, finding_key, load_results, paper_scores,
-                          read_findings)
+from agents.campaign.cells import _mean_std, cell_dataset, finding_key
+from agents.campaign.protocol import final_score, FINDINGS, paper_scores, read_findings
+from agents.campaign.results import load_results
 from imitate_data import list_datasets
 
 ROOT = Path(__file__).resolve().parents[1]

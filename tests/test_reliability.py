@@ -723,7 +723,7 @@ def test_options_that_contradict_themselves_are_errors(command, argv, message, f
     """A repeated key or option would be taken by its last value without a word (which one was
     meant cannot be known); each is refused before anything is read or written."""
     from agents.cli import main as train_cli
-    from agents.sweep import main as sweep_cli
+    from agents.campaign.cli import main as sweep_cli
 
     if command == "sweep" and argv[0] == "run":
         pytest.importorskip("ray")  # without it, run stops first at the missing extra

@@ -44,7 +44,7 @@ import torch
 from tqdm import tqdm
 
 from agents.loop import Learner
-from agents.sweep import Run, restore
+from agents.campaign.runs import restore, Run
 from imitate_data.files import atomic_file
 
 RESULTS = Path(__file__).resolve().parents[2] / "results"

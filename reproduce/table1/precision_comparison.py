@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from agents.sweep import plan
+from agents.campaign.cli import plan
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -7,11 +7,11 @@ The released rule: start from the temperature flag's default, 1.0, and raise it 
 10, 20 (the released README's ladder) until the Q functions stop diverging. V and Q never read the
 policy, so ``ReCOIL.update(train_policy=False)`` follows the V/Q trajectory of a full run, and no
 evaluation return is ever looked at. For each dataset (``--tasks`` names ``<task>-random+expert``,
-where ``agents.recoil.TASK_SETTINGS`` was chosen; ``--datasets`` any other, for a cell whose
+where ``agents.campaign.recoil_settings.TASK_SETTINGS`` was chosen; ``--datasets`` any other, for a cell whose
 Table 1 critics diverged under its task's setting), seed 0, settings are tried in the order
 layernorm off, then on (only where no temperature passes without it), temperatures ascending.
 Each setting runs all ``--steps`` updates (only a max |Q| that is no longer finite stops it
-early) and is then judged by ``agents.recoil.critic_diverged`` on its records, so that a Q that
+early) and is then judged by ``agents.campaign.recoil_settings.critic_diverged`` on its records, so that a Q that
 overshoots and settles passes and one that keeps rising fails; the first that holds is the
 dataset's choice. Records every ``--record-every`` updates: the mean critic loss over the
 interval and the largest max |Q| of the target twin on any batch in it, and, as evidence beside
@@ -22,7 +22,7 @@ falls on the expert's transitions (provenance read for this record only).
 Each setting is a resumable unit (checkpoint under runs/recoil_settings/, result JSON under
 results/recoil_settings/<dataset>/): rerunning the command continues where it stopped. Writes
 results/recoil_settings/table.md and one figure per dataset; the random+expert choices are to be
-copied into ``agents.recoil.TASK_SETTINGS``, the others into ``agents.recoil.DATASET_SETTINGS`` (the
+copied into ``agents.campaign.recoil_settings.TASK_SETTINGS``, the others into ``agents.campaign.recoil_settings.DATASET_SETTINGS`` (the
 table prints them in that form).
 """
 from __future__ import annotations
@@ -36,13 +36,15 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from agents.campaign.recoil_settings import RULE_ORDER, critic_not_finite, judge_critic_run
+from agents.campaign.results import write_json
 from agents.loop import Learner
-from agents.recoil import RULE_ORDER, ReCOIL, critic_not_finite, judge_critic_run
-from agents.sweep import write_json
+from agents.registry import ALGORITHMS
 from imitate_data import list_datasets, load_dataset
 from imitate_data.files import atomic_torch_save
 
 ROOT = Path(__file__).resolve().parents[2]
+ReCOIL = ALGORITHMS["recoil"]
 RESULTS = ROOT / "results" / "recoil_settings"
 RUNS = ROOT / "runs" / "recoil_settings"
 PROBE_SIZE = 16_384  # offline transitions on which the expert's share of the policy weight is read
@@ -84,7 +86,7 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
         # A result is judged again by the rule as it is now: one that no longer fails and has
         # updates left continues from its checkpoint (or starts over without one).
         result = json.loads(path.read_text())
-        reason, finished = judge_critic_run(result, steps)
+        reason, finished = judge_critic_run(result, ReCOIL.Config(), steps)
         if reason is not None or finished or not run:
             return {**result, "passed": reason is None and finished, "reason": reason}
     dataset = load_dataset(dataset_name)
@@ -130,7 +132,7 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
                            "torch_rng": torch.get_rng_state(), "step": step, "records": records}, checkpoint)
     bar.close()
     if reason is None:  # the rule's judgement of a stored run, on this one's records
-        reason, _ = judge_critic_run({"steps": steps, "records": records})
+        reason, _ = judge_critic_run({"steps": steps, "records": records}, ReCOIL.Config())
     result = {"task": dataset.composition.task, "dataset": dataset.name, "temperature": temperature,
               "layernorm": layernorm, "seed": seed, "precision": precision, "steps": steps,
               "record_every": record_every, "probe_expert_fraction": float(probe_is_expert.mean()),
@@ -202,7 +204,7 @@ def _outcome(result: dict) -> str:
 def write_table(choices: dict[str, Choice], command: str) -> None:
     lines = ["# recoil: settings by the divergence rule (critic-only runs)", "",
              f"Command: `{command}`", "",
-             "Rule (`agents.recoil.critic_diverged`, judged once a setting has made all its updates; a max |Q| that "
+             "Rule (`agents.campaign.recoil_settings.critic_diverged`, judged once a setting has made all its updates; a max |Q| that "
              "is not finite stops it at once): max |Q| of the target twin stays finite; the critic loss at the "
              "last record is not ten times its half-way value; after the warm-up of 1 / ((1 - gamma) tau) = 20k "
              "updates, the last max |Q| is under 10 x 200 and not above 1.1 x 200 while up over 1.25x on the "
@@ -221,8 +223,8 @@ def write_table(choices: dict[str, Choice], command: str) -> None:
                          f"{rec['critic_loss'][-1]:.3g} | {max(rec['q_max_abs']):.1f} | {rec['q_max_abs'][-1]:.1f} | "
                          f"{rec['awr_weight_capped'][-1]:.1%} | "
                          f"{rec['expert_weight_share'][-1]:.1%} ({r['probe_expert_fraction']:.1%}) |")
-    lines += ["", "Chosen (by dataset; `agents.recoil.TASK_SETTINGS` holds each task's random+expert choice, "
-              "`agents.recoil.DATASET_SETTINGS` the others):", "",
+    lines += ["", "Chosen (by dataset; `agents.campaign.recoil_settings.TASK_SETTINGS` holds each task's random+expert choice, "
+              "`agents.campaign.recoil_settings.DATASET_SETTINGS` the others):", "",
               "```python"]
     lines += [f"{dataset!r}: {{'temperature': {c.chosen['temperature']}, 'layernorm': {c.chosen['layernorm']}}},"
               if c.chosen else f"# {dataset}: {c.outcome}" for dataset, c in choices.items()]

@@ -38,7 +38,7 @@ import torch
 from tqdm import tqdm
 
 from agents.loop import Learner, policy_action
-from agents.table import load_results
+from agents.campaign.results import load_results
 from imitate_data import load_dataset
 from imitate_data.files import atomic_file
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from agents import loop
+from agents import precision
 from agents.bf16 import emulated_bf16_gemms
 from agents.loop import Learner
 
@@ -89,8 +89,8 @@ def test_update_precision_emulates_the_products_only_on_a_cpu_without_native_bf1
         autocasts = F.linear(x, weight, bias)
     assert not torch.equal(emulated, autocasts)  # this seed's sums round apart somewhere
     for native, expected in ((False, emulated), (True, autocasts)):
-        monkeypatch.setattr(loop, "native_bf16", lambda device="cpu": native)
-        context = loop.update_precision("cpu", "bf16")
+        monkeypatch.setattr(precision, "native_bf16", lambda device="cpu": native)
+        context = precision.update_precision("cpu", "bf16")
         for _ in range(2):  # reusable, as a Learner enters it every update
             with context:
                 assert torch.equal(F.linear(x, weight, bias), expected)
@@ -101,7 +101,7 @@ def test_update_precision_emulates_the_products_only_on_a_cpu_without_native_bf1
 def test_recoil_updates_with_emulated_products_follow_autocasts_far_closer_than_fp32(small_dataset, monkeypatch):
     """Three ReCOIL updates: emulated and autocast's kernels part by float32 sums' rounding,
     orders of magnitude less than bf16 and fp32 part."""
-    monkeypatch.setattr(loop, "native_bf16", lambda device="cpu": False)
+    monkeypatch.setattr(precision, "native_bf16", lambda device="cpu": False)
     emulated = Learner.build("recoil", small_dataset, steps=100, seed=0, precision="bf16", batch_size=64)
     runs = {"emulated": emulated, "autocast": emulated.twin(), "fp32": emulated.twin(precision="fp32")}
     runs["autocast"].autocast = torch.autocast("cpu", dtype=torch.bfloat16, cache_enabled=False)
@@ -119,7 +119,7 @@ def test_recoil_updates_with_emulated_products_follow_autocasts_far_closer_than_
 def test_compiled_losses_under_torch_func_train_with_the_emulation_installed(small_dataset, monkeypatch):
     """BC's loss and gradient are one torch.func graph (``fused_backward``), where a custom
     operator's autograd is refused: autocast's own kernels run there, and it trains."""
-    monkeypatch.setattr(loop, "native_bf16", lambda device="cpu": False)
+    monkeypatch.setattr(precision, "native_bf16", lambda device="cpu": False)
     learner = Learner.build("bc", small_dataset, steps=10, seed=0, precision="bf16", batch_size=32)
     before = [p.detach().clone() for p in learner.algorithm.policy.parameters()]
     learner.compile()

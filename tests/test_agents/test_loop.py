@@ -82,7 +82,7 @@ def test_tensorboard_clear_errors_with_or_without_it(small_dataset, tmp_path, mo
 def test_a_network_stepped_inside_an_update_is_seen_with_its_new_weights_under_bf16():
     """The update's bf16 context keeps no weight-cast cache: a network used, stepped and used
     again in one update (ReCOIL's V) computes with its new weights."""
-    from agents.loop import update_precision
+    from agents.precision import update_precision
 
     layer, x = torch.nn.Linear(4, 4), torch.randn(2, 4)
     with update_precision("cpu", "bf16"):
@@ -136,12 +136,12 @@ def test_auto_precision_takes_bf16_only_where_the_cpu_has_native_bf16(small_data
     fp32 (benchmarks/bench_precision.py): "auto" then trains in fp32 and says so in the
     checkpoint; an explicit "bf16" is honoured."""
     from agents import checkpoint as checkpoints
-    from agents import loop
+    from agents import precision
 
-    monkeypatch.setattr(loop, "native_bf16", lambda device="cpu": native)
+    monkeypatch.setattr(precision, "native_bf16", lambda device="cpu": native)
     train("bc", small_dataset, steps=4, eval_every=4, eval_episodes=1, progress=False, precision="auto",
           out_dir=tmp_path / "auto", batch_size=32)
     assert checkpoints.load(tmp_path / "auto" / "checkpoint.pt")["precision"] == ("bf16" if native else "fp32")
-    assert loop.resolve_precision("bf16") == "bf16"
+    assert precision.resolve_precision("bf16") == "bf16"
     with pytest.raises(ValueError, match="precision must be one of 'fp32', 'bf16', 'auto', got 'fp16'"):
-        loop.resolve_precision("fp16")
+        precision.resolve_precision("fp16")

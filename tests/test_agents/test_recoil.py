@@ -13,8 +13,9 @@ import torch
 from agents import train
 from agents.discriminator import Discriminator, DiscriminatorOptions
 from agents.networks import TwinQ, ValueNet
-from agents.recoil import (DATASET_SETTINGS, RULE_ORDER, TASK_SETTINGS, ReCOIL, ReCOILConfig,
-                           critic_diverged, critic_not_finite, judge_critic_run)
+from agents.campaign.recoil_settings import (DATASET_SETTINGS, RULE_ORDER, TASK_SETTINGS, critic_diverged,
+                                             critic_not_finite, judge_critic_run)
+from agents.recoil import ReCOIL, ReCOILConfig
 from imitate_data import parse_dataset_name
 
 SETTINGS_RESULTS = Path(__file__).resolve().parents[2] / "results" / "recoil_settings"
@@ -100,10 +101,10 @@ def test_a_critic_run_is_judged_on_its_whole_course():
     def result(q, upto=10):
         return {"steps": 100_000, "records": {"step": steps[:upto], "q_max_abs": q[:upto], "critic_loss": loss[:upto]}}
 
-    assert judge_critic_run(result(overshoot)) == (None, True)
-    assert "up 2.00x" in judge_critic_run(result(rising))[0]
-    assert judge_critic_run(result(rising, upto=6)) == (None, False)  # 600 at 60k: not judged yet
-    assert "nan" in judge_critic_run(result([250, math.nan] + rising[2:], upto=4))[0]
+    assert judge_critic_run(result(overshoot), ReCOILConfig()) == (None, True)
+    assert "up 2.00x" in judge_critic_run(result(rising), ReCOILConfig())[0]
+    assert judge_critic_run(result(rising, upto=6), ReCOILConfig()) == (None, False)  # 600 at 60k: not judged yet
+    assert "nan" in judge_critic_run(result([250, math.nan] + rising[2:], upto=4), ReCOILConfig())[0]
 
 
 def _first_pass_choices() -> dict[str, dict]:
@@ -121,7 +122,7 @@ def _rule_choice(folder: Path) -> tuple[str, dict | None]:
         path = folder / f"temp{temperature:g}-ln{int(layernorm)}.json"
         if not path.exists():
             return "in progress", None
-        reason, finished = judge_critic_run(json.loads(path.read_text()))
+        reason, finished = judge_critic_run(json.loads(path.read_text()), ReCOILConfig())
         if reason is None:
             return ("passed", {"temperature": temperature, "layernorm": layernorm}) if finished else ("in progress", None)
     return "none passed", None

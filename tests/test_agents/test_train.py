@@ -11,7 +11,7 @@ from agents import ALGORITHMS, train
 from agents.cli import main as train_cli
 from agents.compile import fused_backward
 from agents.networks import GaussianPolicy
-from agents.recoil import recoil_extraction_weights
+from agents.recoil_eq15 import recoil_extraction_weights
 from helpers import SMALL, killed_at_update
 
 FAST = {"recoil": {"batch_size": 128},

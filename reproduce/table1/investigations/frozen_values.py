@@ -29,7 +29,7 @@ import torch
 from tqdm import tqdm
 
 from agents.loop import Learner
-from agents.sweep import Run, trained_learner, trained_state
+from agents.campaign.runs import Run, trained_learner, trained_state
 from imitate_data import load_dataset
 from imitate_data.files import atomic_write_text
 

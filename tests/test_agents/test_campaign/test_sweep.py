@@ -18,10 +18,12 @@ import imitate_data
 from agents import ALGORITHMS
 from agents.loop import EVAL_SEED_BASE
 from agents.checkpoint import CheckpointError
-from agents.sweep import (FINAL_SEED_BASE, Run, execute, final_evaluation, main, plan, restore, run_in_process,
-                          run_sweep, trained_state, unfinished, write_json)
-from agents.table import ResultError
-from agents.table import paper_scores
+from agents.campaign.cli import main, plan
+from agents.campaign.results import write_json
+from agents.campaign.runs import execute, final_evaluation, FINAL_SEED_BASE, restore, Run, trained_state, unfinished
+from agents.campaign.sweep import run_in_process, run_sweep
+from agents.campaign.results import ResultError
+from agents.campaign.protocol import paper_scores
 from helpers import SMALL, environment
 from imitate_data import list_datasets
 
@@ -266,13 +268,13 @@ def test_a_damaged_result_is_unfinished_named_by_status_and_moved_aside_before_i
 def test_a_run_whose_scores_are_not_finite_writes_no_result(whole, tmp_path, monkeypatch):
     import numpy as np
 
-    import agents.sweep as sweep
+    import agents.campaign.runs as runs_module
 
     runs = copied(whole, tmp_path)
     victim = runs[0]
     victim.result_path.unlink()
     (victim.run_dir / "final.json").unlink()
-    monkeypatch.setattr(sweep, "final_evaluation", lambda *args, **kwargs: np.full(victim.final_episodes, np.nan))
+    monkeypatch.setattr(runs_module, "final_evaluation", lambda *args, **kwargs: np.full(victim.final_episodes, np.nan))
     with pytest.raises(ResultError, match=re.escape(victim.label) + r": its result is not written.*final_evaluation "
                                                                       r"are \[nan"):
         run_in_process(runs)

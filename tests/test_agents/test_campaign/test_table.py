@@ -6,8 +6,10 @@ import re
 
 import pytest
 
-from agents.table import (ResultError, budget, cell_comparison, critic_divergence, disagrees, load_results,
-                          markdown, read_findings, read_notes, stem_of, still_rising, write_table)
+from agents.campaign.cells import budget, cell_comparison
+from agents.campaign.protocol import critic_divergence, disagrees, read_findings, read_notes, still_rising
+from agents.campaign.render import markdown, write_table
+from agents.campaign.results import load_results, ResultError, stem_of
 
 
 def result(seed: int, curve: list[float], wall: float = 3600.0, resumed: int | None = None,
@@ -291,7 +293,7 @@ def test_a_damaged_result_is_named_and_left_out_of_the_table_never_counted(damag
     """One checked reader (``read_result``): schema, finite scores, the run its path names. The
     table names the file and leaves it out (its cell says missing); ``imitate-sweep table`` says
     so on stderr and exits 1, and never prints ``nan``."""
-    from agents.sweep import main
+    from agents.campaign.cli import main
 
     runs = tmp_path / "results" / "runs"
     group = [result(s, [10, 20, 30 + s], algorithm="rce", dataset="hopper-medium+expert") for s in range(3)]
