@@ -72,7 +72,7 @@ class Algorithm(Stateful):
     def reads_offline(cls, cfg) -> bool:
         """Whether training with ``cfg`` reads the offline mixture: a batch of it, its d0 or its
         observation statistics. An algorithm that reads the expert split only says False: its run
-        on one of a task's compositions is its run on the others (``agents.loop.expert_split_twins``).
+        on one of a task's compositions is its run on the others (``agents.campaign.runs.expert_split_twins``).
         ``tests/test_agents/test_algorithm.py`` holds every answer to the batches asked for."""
         return True
 

@@ -11,7 +11,7 @@ autocast does (which ops cast, the bf16 tensors between layers) is left to autoc
 
 ``emulated_bf16_gemms()`` installs the emulation for ``linear``, ``mm``, ``addmm``, ``bmm`` and
 ``baddbmm`` (the products of this package's networks) in the kernels autocast runs on a CPU,
-for the duration of a ``with`` block: ``agents.loop.update_precision`` enters it around every
+for the duration of a ``with`` block: ``agents.precision.update_precision`` enters it around every
 bf16 update on a CPU without native bf16. Other products (``matmul``, convolutions) keep
 autocast's own kernels.
 """
@@ -123,7 +123,7 @@ class emulated_bf16_gemms:
     kernels autocast runs: the on-disk ones are off inside, since a graph compiled with
     autocast's own kernels would otherwise be served to an emulated run, and the other way
     round. Its in-process cache of compiled code is as blind, so a process runs all its bf16
-    updates emulated or none (``agents.loop.update_precision`` decides by the CPU)."""
+    updates emulated or none (``agents.precision.update_precision`` decides by the CPU)."""
 
     def __enter__(self) -> emulated_bf16_gemms:
         import torch._functorch.config

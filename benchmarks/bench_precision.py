@@ -4,7 +4,7 @@ compile=True)`` against ``precision="fp32"``, side by side in one process, inter
 
     python benchmarks/bench_precision.py [--algorithms recoil smodice] [--rounds 5] [--updates 20]
 
-It prints what ``agents.loop.native_bf16`` says of the CPU, the rule ``precision="auto"``
+It prints what ``agents.precision.native_bf16`` says of the CPU, the rule ``precision="auto"``
 follows: with AMX (Sapphire Rapids) bf16 was the faster (benchmarks/README.md). On an
 AVX2-only CPU bf16 runs emulated products (``agents.bf16``), where autocast's own kernels, the
 reference ones, took 14-19x fp32's time.

@@ -6,8 +6,8 @@ Ray's own cost per task (start-up, scheduling), measured side by side in one run
 The runs: ``bc`` with seeds 0..runs-1 on a small hopper-random+expert variant built from a
 throwaway zoo in a temporary Minari root (``imitate_data.testing``'s; the cost of an update does not
 depend on the data), evaluated every steps/4 over 5 episodes, final evaluation over 10. First
-the in-process reference (``agents.sweep.run_in_process``, in this process with torch imported
-and the data loaded: its best case), then ``agents.sweep.run_sweep`` from a fresh local
+the in-process reference (``agents.campaign.sweep.run_in_process``, in this process with torch imported
+and the data loaded: its best case), then ``agents.campaign.sweep.run_sweep`` from a fresh local
 ``ray.init()`` (every core) to the last result written, so Ray's start-up is counted. Both
 write to their own temporary folders. The load average before and after is printed: other
 jobs on the cores lower the ratio.

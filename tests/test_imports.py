@@ -135,6 +135,53 @@ def test_the_face_is_the_dataset_api():
     assert sorted(public_names() & shared) == []
 
 
+ANALYSES = ("reproduce", "benchmarks", "scripts")  # the scripts outside the packages that read runs and results
+RAY_DRIVER = "agents.campaign.sweep"
+# The modules that write the campaign's reports: they read results and the protocol's rules, never a run's driver.
+REPORTS = ("agents.campaign.protocol", "agents.campaign.cells", "agents.campaign.render", "agents.campaign.results",
+           "agents.campaign.runs")
+
+
+def script_imports() -> dict[str, list[tuple[str, list[str]]]]:
+    """Script path -> its imports of the packages' modules, for every script of ``ANALYSES``."""
+    known = modules()
+    return {path.relative_to(ROOT).as_posix(): imports(path.stem, path, known)
+            for folder in ANALYSES for path in sorted((ROOT / folder).rglob("*.py"))}
+
+
+def algorithm_modules() -> set[str]:
+    """The modules ``agents.registry`` takes the algorithms of ``ALGORITHMS`` from."""
+    return {target for target in graph()["agents.registry"] if target != "agents.algorithm"}
+
+
+def test_analyses_and_reports_never_import_the_ray_driver():
+    """Analyses (reproduce/, benchmarks/, scripts/) restore runs through ``agents.campaign.runs``
+    and reports read results; only ``imitate-sweep`` (``agents.campaign.cli``) and benchmarks/bench_sweep.py,
+    which times the driver, import the Ray driver."""
+    wrong = [f"{script} imports {RAY_DRIVER}" for script, found in script_imports().items()
+             if script != "benchmarks/bench_sweep.py" and any(target == RAY_DRIVER for target, _ in found)]
+    wrong += [f"{name} imports {RAY_DRIVER}" for name in REPORTS if RAY_DRIVER in graph()[name]]
+    assert wrong == []
+
+
+def test_no_module_reads_another_algorithms_internals():
+    """The rule: an algorithm module (one ``agents.registry`` takes an algorithm from) is read only
+    through the registry, by name. So the registry is the one module of the packages, and the
+    analyses, that imports an algorithm module (tests aside: they test each one's internals), no
+    algorithm module imports another (what two share lives in a module of its own: ``dual_v``,
+    ``td3bc``, ``discriminator``), and the settings rule of ``recoil``
+    (``agents.campaign.recoil_settings``), which the reports read, imports no algorithm at all."""
+    algorithms = algorithm_modules()
+    assert {"agents.recoil", "agents.recoil_eq15", "agents.ivlearn", "agents.smodice"} <= algorithms
+    edges = graph()
+    wrong = [f"{name} imports {target}" for name, targets in edges.items() if name != "agents.registry"
+             for target in targets if target in algorithms]
+    wrong += [f"{script} imports {target}" for script, found in script_imports().items()
+              for target, _ in found if target in algorithms]
+    assert wrong == []
+    assert not {t for t in edges["agents.campaign.recoil_settings"] if t.split(".")[0] == "agents"}
+
+
 def test_the_graph_sees_what_it_checks():
     """The reader itself: it finds the packages' modules and edges it must (a reader that saw
     nothing would pass the tests above)."""

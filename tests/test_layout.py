@@ -1,5 +1,6 @@
 """The Layout section of docs/architecture.md lists every module of the tree, one line each, and
-nothing else; the scripts outside the packages sit where their kind says."""
+nothing else; the scripts outside the packages sit where their kind says; no module of the
+packages holds more than one screenful of jobs (``MAX_LINES``)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,6 +8,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("imitate_data", "agents", "tests", "benchmarks", "reproduce", "scripts")
 ARCHITECTURE = ROOT / "docs" / "architecture.md"
+PACKAGES = ("imitate_data", "agents")
+MAX_LINES = 400  # past this a module has grown a second job: split it by job
 
 
 def listed() -> set[str]:
@@ -39,3 +42,9 @@ def test_benchmarks_are_speed_benchmarks_and_no_script_reaches_into_tests():
     assert sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if not p.name.startswith("bench_")) == []
     scripts = [p for folder in ("benchmarks", "reproduce", "scripts") for p in (ROOT / folder).rglob("*.py")]
     assert scripts and [p.relative_to(ROOT).as_posix() for p in scripts if "sys.path" in p.read_text()] == []
+
+
+def test_no_module_of_the_packages_is_over_400_lines():
+    long = {p.relative_to(ROOT).as_posix(): n for package in PACKAGES for p in (ROOT / package).rglob("*.py")
+            if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    assert long == {}

@@ -72,7 +72,7 @@ def test_a_module_added_to_an_algorithm_is_in_its_checkpoint():
 @pytest.mark.parametrize("name", sorted(ALGORITHMS))
 @pytest.mark.parametrize("standardize", [False, True])
 def test_reads_offline_says_whether_a_run_touches_the_offline_mixture(name, standardize):
-    """The answer a run's twins rest on (``agents.loop.expert_split_twins``), against the batches
+    """The answer a run's twins rest on (``agents.campaign.runs.expert_split_twins``), against the batches
     the algorithm asks for in every phase of its updates and the statistics it trains on."""
     cls = ALGORITHMS[name]
     if standardize and "standardize" not in cls.Config.__dataclass_fields__:
