@@ -29,8 +29,8 @@ from agents.compile import compile_losses
 from agents.data import TrainingData, prepare
 from agents.options import check_options, check_run_arguments, sizing_options
 from agents.registry import ALGORITHMS
-from imitate_data import (Composition, DatasetSizes, ImitationDataset, atomic_file, atomic_torch_save,
-                          available_memory, episode_returns, format_bytes, list_datasets, parse_dataset_name)
+from imitate_data import (Composition, DatasetSizes, ImitationDataset, Rollouts, atomic_file, atomic_torch_save,
+                          available_memory, format_bytes, list_datasets, parse_dataset_name, roll_out)
 
 EVAL_SEED_BASE = 10_000
 
@@ -143,10 +143,21 @@ def policy_action(algorithm: Algorithm) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def evaluate(algorithm: Algorithm, data: TrainingData, dataset: ImitationDataset, episodes: int,
-             seed_base: int = EVAL_SEED_BASE) -> np.ndarray:
-    """Undiscounted returns of deterministic actions over ``episodes`` seeded episodes."""
+             seed_base: int = EVAL_SEED_BASE) -> Rollouts:
+    """Deterministic actions over ``episodes`` seeded episodes: returns (and successes, on a
+    goal-conditioned task)."""
     with data.wrap_env(dataset.make_env()) as env:
-        return episode_returns(env, policy_action(algorithm), episodes, seed_base)
+        return roll_out(env, policy_action(algorithm), episodes, seed_base)
+
+
+def scores(dataset: ImitationDataset, rollouts: Rollouts) -> dict[str, float]:
+    """An evaluation's numbers: the returns' mean and std, both normalized scores of the mean,
+    and the success rate where the task reports one."""
+    mean = rollouts.returns.mean()
+    row = {"return_mean": float(mean), "return_std": float(rollouts.returns.std()),
+           "normalized_score": float(dataset.normalize_score(mean)),
+           "d4rl_normalized_score": float(dataset.d4rl_normalize_score(mean))}
+    return row if rollouts.success_rate is None else {**row, "success_rate": rollouts.success_rate}
 
 
 class OutOfMemory(ValueError):
@@ -240,7 +251,7 @@ class Learner:
                     logs = self.algorithm.update(batch, **update_options)
         return logs
 
-    def evaluate(self, episodes: int, seed_base: int = EVAL_SEED_BASE) -> np.ndarray:
+    def evaluate(self, episodes: int, seed_base: int = EVAL_SEED_BASE) -> Rollouts:
         return evaluate(self.algorithm, self.data, self.dataset, episodes, seed_base)
 
 
@@ -394,10 +405,7 @@ def train(name: str, dataset: ImitationDataset, *, steps: int, seed: int = 0, ev
             step += 1
             bar.update(1)
             if step % eval_every == 0 or step == steps:
-                returns = learner.evaluate(eval_episodes)
-                row = {"step": step, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                       "normalized_score": float(dataset.normalize_score(returns.mean())),
-                       "d4rl_normalized_score": float(dataset.d4rl_normalize_score(returns.mean())),
+                row = {"step": step, **scores(dataset, learner.evaluate(eval_episodes)),
                        **{k: float(v) for k, v in logs.items()}}
                 history.append(row)
                 bar.set_postfix(score=f"{row['normalized_score']:.1f}")

@@ -27,6 +27,7 @@ import json
 import math
 import os
 import re
+import shutil
 import socket
 import subprocess
 import sys
@@ -41,11 +42,11 @@ import torch
 import imitate_data
 from agents.cli import options_of
 from agents import checkpoint as checkpoints
-from agents.loop import Learner, expert_split_twins, make_config, native_bf16, resolved_config, train
+from agents.loop import Learner, expert_split_twins, make_config, native_bf16, resolved_config, scores, train
 from agents.registry import ALGORITHMS
 from agents.table import ResultError, check_result, key_of, read_result, stem_of, twin_cells, write_table
-from imitate_data import (DatasetError, DatasetSizes, atomic_write_text, list_datasets, load_dataset,
-                          parse_arguments, parse_dataset_name)
+from imitate_data import (DatasetError, DatasetSizes, Rollouts, atomic_file, atomic_write_text, list_datasets,
+                          load_dataset, parse_arguments, parse_dataset_name)
 
 RUNS_ROOT = Path("runs") / "sweep"  # checkpoints and logs: not committed (runs/ is gitignored)
 RESULTS_ROOT = Path("results") / "runs"  # one JSON per finished run: committed
@@ -266,9 +267,9 @@ def restore(run: Run) -> tuple[dict, Learner]:
     return state, trained_learner(run, dataset, state)
 
 
-def final_evaluation(run: Run, dataset, state: dict, episodes: int, seed_base: int = FINAL_SEED_BASE) -> np.ndarray:
-    """Returns of the policy in the run's checkpointed ``state`` (``trained_state``) over ``episodes``
-    seeded episodes, with the loop's own ``evaluate`` and the algorithm rebuilt as ``train`` builds it."""
+def final_evaluation(run: Run, dataset, state: dict, episodes: int, seed_base: int = FINAL_SEED_BASE) -> Rollouts:
+    """The policy in the run's checkpointed ``state`` (``trained_state``) over ``episodes`` seeded
+    episodes, with the loop's own ``evaluate`` and the algorithm rebuilt as ``train`` builds it."""
     # deterministic actions draw no random numbers
     return trained_learner(run, dataset, state).evaluate(episodes, seed_base=seed_base)
 
@@ -293,14 +294,56 @@ def execute(run: Run) -> dict:
                           f"the run's log is {run.run_dir / 'log.csv'}") from None
 
 
-def _cached_returns(path: Path, episodes: int) -> np.ndarray | None:
-    """The final evaluation's returns kept in ``path``, if they are ``episodes`` numbers."""
-    cached = _read_json(path) or {}
-    returns = cached.get("returns")
-    if (cached.get("episodes") == episodes and isinstance(returns, list) and len(returns) == episodes
-            and all(isinstance(r, (int, float)) and not isinstance(r, bool) for r in returns)):
-        return np.array(returns, dtype=float)
+def shorter_run(run: Run) -> Run | None:
+    """The longest run in ``run``'s runs root that is ``run`` but for fewer steps and whose
+    training is finished (its checkpoint holds its last step, checked), or None."""
+    found = []
+    for spec in run.run_dir.parent.glob("seed*/run.json"):
+        try:
+            other = Run.from_folder(spec.parent)
+        except ValueError:
+            continue
+        if other.steps < run.steps and {**other.spec(), "steps": run.steps} == run.spec():
+            found.append(other)
+    for other in sorted(found, key=lambda r: r.steps, reverse=True):
+        try:
+            if checkpoints.load(other.run_dir / "checkpoint.pt")["step"] == other.steps:
+                return other
+        except (FileNotFoundError, checkpoints.CheckpointError):
+            continue
     return None
+
+
+def continue_shorter(run: Run) -> str | None:
+    """Start ``run`` from the checkpoint of its ``shorter_run``, if there is one, and return that
+    run's stem. No algorithm's trajectory depends on the run's length (recoil's schedule spans
+    its fixed ``actor_decay_steps``), so a run of N steps is the first N steps of a longer one
+    and continuing it is resuming (tests/test_agents/test_sweep.py checks both)."""
+    shorter = shorter_run(run)
+    if shorter is None:
+        return None
+    with atomic_file(run.run_dir / "checkpoint.pt", "a continued run's checkpoint") as copy:
+        shutil.copyfile(shorter.run_dir / "checkpoint.pt", copy)
+    print(f"{run.label}: continuing {shorter.label} from its step {shorter.steps}", flush=True)
+    return shorter.stem
+
+
+def _cached_rollouts(path: Path, episodes: int) -> Rollouts | None:
+    """The final evaluation kept in ``path``, if it holds ``episodes`` returns (and as many
+    success flags, or none)."""
+    cached = _read_json(path) or {}
+    returns, successes = cached.get("returns"), cached.get("successes")
+    if (cached.get("episodes") == episodes and isinstance(returns, list) and len(returns) == episodes
+            and all(isinstance(r, (int, float)) and not isinstance(r, bool) for r in returns)
+            and (successes is None or isinstance(successes, list) and len(successes) == episodes
+                 and all(isinstance(f, bool) for f in successes))):
+        return Rollouts(np.array(returns, dtype=float), None if successes is None else np.array(successes))
+    return None
+
+
+def successes_of(rollouts: Rollouts) -> dict:
+    """The episodes' success flags as a result records them (nothing where the task has none)."""
+    return {} if rollouts.successes is None else {"successes": rollouts.successes.tolist()}
 
 
 def _execute(run: Run, start: float) -> dict:
@@ -310,6 +353,7 @@ def _execute(run: Run, start: float) -> dict:
                 "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds")},
                run.run_dir / "worker.json")  # who holds the run now: `status` shows it
     checkpoint = run.run_dir / "checkpoint.pt"
+    continued = None if checkpoint.exists() else continue_shorter(run)
     resumed_from = checkpoints.load(checkpoint)["step"] if checkpoint.exists() else 0
     print(f"{run.label}: {'resuming at step ' + str(resumed_from) if resumed_from else 'starting'} "
           f"(pid {os.getpid()} on {socket.gethostname()})", flush=True)
@@ -334,15 +378,13 @@ def _execute(run: Run, start: float) -> dict:
     state = trained_state(run, dataset)
     final = None
     if run.final_episodes:
-        returns = _cached_returns(run.run_dir / "final.json", run.final_episodes)
-        if returns is None:
-            returns = final_evaluation(run, dataset, state, run.final_episodes)
-            write_json({"episodes": run.final_episodes, "returns": returns.tolist()}, run.run_dir / "final.json")
-        final = {"episodes": run.final_episodes, "seed_base": FINAL_SEED_BASE,
-                 "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                 "normalized_score": float(dataset.normalize_score(returns.mean())),
-                 "d4rl_normalized_score": float(dataset.d4rl_normalize_score(returns.mean())),
-                 "returns": returns.tolist()}
+        rollouts = _cached_rollouts(run.run_dir / "final.json", run.final_episodes)
+        if rollouts is None:
+            rollouts = final_evaluation(run, dataset, state, run.final_episodes)
+            write_json({"episodes": run.final_episodes, "returns": rollouts.returns.tolist(),
+                        **successes_of(rollouts)}, run.run_dir / "final.json")
+        final = {"episodes": run.final_episodes, "seed_base": FINAL_SEED_BASE, **scores(dataset, rollouts),
+                 "returns": rollouts.returns.tolist(), **successes_of(rollouts)}
     commit, dirty = _git_commit()
     last = history[-1]
     return {**run.spec(), "dataset_key": run.dataset_key,
@@ -356,6 +398,7 @@ def _execute(run: Run, start: float) -> dict:
                                           dataset.metadata["d4rl_ref_max_score"]]},
             "wall_time_s": round(time.perf_counter() - start, 2),  # of the attempt that finished it
             "resumed_from_step": resumed_from,
+            "continued_from": continued,  # the stem of the shorter run whose checkpoint it started from
             "host": socket.gethostname(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             # bf16 products in hardware kernels or emulated (agents.bf16), on the host that finished it
             **({"bf16_products": "native" if native_bf16() else "emulated"} if run.precision == "bf16" else {}),

@@ -59,7 +59,7 @@ _REQUIRED = {"algorithm": str, "dataset": str, "seed": int, "steps": int, "preci
              "eval_episodes": int, "final_episodes": int, "evaluations": list, "last_evaluation": dict,
              "final_evaluation": (dict, type(None)), "wall_time_s": (int, float)}
 _OPTIONAL = {"compile": bool, "options": dict, "config": dict, "sizes": (dict, type(None)), "dataset_key": str,
-             "resumed_from_step": (int, type(None))}
+             "resumed_from_step": (int, type(None)), "continued_from": (str, type(None))}
 SCORE_KEYS = ("normalized_score", "d4rl_normalized_score")
 
 
@@ -162,6 +162,12 @@ def final_score(result: dict, scale: str) -> float:
     """The final evaluation's score where the run made one, else the last periodic evaluation's."""
     final = result["final_evaluation"] or result["last_evaluation"]
     return final[SCALES[scale]]
+
+
+def final_success(result: dict) -> float | None:
+    """The final evaluation's success rate (else the last periodic one's); None on a task that
+    reports no success."""
+    return (result["final_evaluation"] or result["evaluations"][-1]).get("success_rate")
 
 
 def last_three(result: dict, scale: str) -> float:
@@ -433,6 +439,18 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
                 text += " [{:.2f} ± {:.2f}]".format(*paper[(algorithm, dataset)])
             row.append(text)
         lines.append(f"| {dataset} | " + " | ".join(row) + " |")
+    with_success = [(a, d) for d in rows for a in columns
+                    if cells.get((a, d)) and all(final_success(r) is not None for r in cells[(a, d)])]
+    rated = [a for a in columns if any(column == a for column, _ in with_success)]
+    if with_success:
+        lines += ["", "## Final success rate, % of episodes that end at the goal", "",
+                  "On the goal-conditioned tasks: the fraction of the final evaluation's episodes whose last step "
+                  "reports success, mean ± std over seeds.", "",
+                  "| dataset | " + " | ".join(rated) + " |", "|---" * (len(rated) + 1) + "|"]
+        for dataset in dict.fromkeys(d for _, d in with_success):
+            lines.append(f"| {dataset} | " + " | ".join(
+                f"{_mean_std([100 * final_success(r) for r in cells[(a, dataset)]])} (n={len(cells[(a, dataset)])})"
+                if (a, dataset) in with_success else "missing" for a in rated) + " |")
     lines += ["", "## Every cell with results", "",
               "\"best periodic\": each seed's best periodic evaluation, the released ReCOIL code's `best_eval_returns`, "
               "which the paper may report (it does not say); the table's number is the final score. \"expert\": the "

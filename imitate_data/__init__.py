@@ -7,11 +7,11 @@
 
 Besides the data, the face also holds what the learners in ``agents`` share with the zoo's
 trainer (``agents`` imports nothing else from this package): the network pieces and the
-Gaussian policy density (``nn``), the evaluation routine (``episode_returns``), the atomic
+Gaussian policy density (``nn``), the evaluation routine (``roll_out``, ``episode_returns``), the atomic
 writes, locks and checked ``torch.load`` of run folders and what bounds the options that ask for
 cores or memory (``files``), and the parsing of repeated command-line options (``cli``).
 """
-from imitate_data.collect import episode_returns
+from imitate_data.collect import Rollouts, episode_returns, roll_out
 from imitate_data.dataset import ImitationDataset, build_dataset, load_dataset
 from imitate_data.envs import EnvironmentUnavailable
 from imitate_data.cli import parse_arguments
@@ -32,8 +32,9 @@ __version__ = package_version()  # what builds and sweep results record as packa
 
 __all__ = [
     "__version__", "BATCH_KEYS", "AbsorbingState", "Composition", "DatasetError", "DatasetSizes", "EnvironmentUnavailable",
-    "ImitationDataset", "NormalizedScore", "StandardizeObservation", "TorchTransitions", "Transitions",
+    "ImitationDataset", "NormalizedScore", "Rollouts", "StandardizeObservation", "TorchTransitions", "Transitions",
     "add_absorbing_state", "build_dataset", "list_datasets", "load_dataset", "parse_dataset_name", "robotics_datasets",
+    "roll_out",
     # shared with agents (see above)
     "FP32Linear", "FolderInUse", "LOG_STD_MAX", "LOG_STD_MIN", "TensorFileError", "TwinQ", "atomic_file",
     "atomic_torch_save", "atomic_write_text", "available_memory", "check_folder", "episode_returns", "file_lock",

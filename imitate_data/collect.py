@@ -238,17 +238,38 @@ def mean_return(env: gym.Env, policy: Policy, base: int, episodes: int, progress
     return evaluate(env, policy, base, episodes, progress, desc, pool).mean_return
 
 
-def episode_returns(env: gym.Env, act: Callable[[np.ndarray], np.ndarray], episodes: int,
-                    seed_base: int) -> np.ndarray:
-    """Undiscounted returns of ``act`` (observation -> action) over ``episodes`` episodes reset
-    with seeds ``seed_base + k``: the evaluation of the zoo's SAC trainer and of every agent.
-    Unlike ``collect`` nothing is recorded, and any noise is the caller's (``act`` draws it)."""
-    returns = np.zeros(episodes)
+@dataclass(frozen=True)
+class Rollouts:
+    """Seeded episodes of a policy: their undiscounted returns and, where the environment reports
+    it (the goal-conditioned tasks), whether each ended at its goal (its last step's flag, as
+    ``collect`` records ``Episode.success``)."""
+
+    returns: np.ndarray
+    successes: np.ndarray | None
+
+    @property
+    def success_rate(self) -> float | None:
+        return None if self.successes is None else float(self.successes.mean())
+
+
+def roll_out(env: gym.Env, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed_base: int) -> Rollouts:
+    """``act`` (observation -> action) over ``episodes`` episodes reset with seeds ``seed_base + k``:
+    the evaluation of the zoo's SAC trainer and of every agent. Unlike ``collect`` nothing is
+    recorded, and any noise is the caller's (``act`` draws it)."""
+    returns, successes = np.zeros(episodes), []
     for k in range(episodes):
         obs, _ = env.reset(seed=seed_base + k)
         done = False
         while not done:
-            obs, reward, terminated, truncated, _ = env.step(act(obs))
+            obs, reward, terminated, truncated, info = env.step(act(obs))
             returns[k] += reward
             done = terminated or truncated
-    return returns
+        successes.append(success_flag(info))
+    reported = episodes > 0 and all(flag is not None for flag in successes)
+    return Rollouts(returns, np.array(successes, dtype=bool) if reported else None)
+
+
+def episode_returns(env: gym.Env, act: Callable[[np.ndarray], np.ndarray], episodes: int,
+                    seed_base: int) -> np.ndarray:
+    """The returns of ``roll_out``."""
+    return roll_out(env, act, episodes, seed_base).returns

@@ -23,7 +23,7 @@ from agents.sweep import (FINAL_SEED_BASE, Run, execute, final_evaluation, main,
 from agents.table import ResultError
 from agents.table import paper_scores
 from helpers import SMALL, environment
-from imitate_data import list_datasets
+from imitate_data import Rollouts, list_datasets
 
 ray = pytest.importorskip("ray")  # the `test` extra installs it; without it only these tests skip
 
@@ -115,7 +115,7 @@ def test_the_final_evaluation_rebuilds_the_trained_policy(whole, small_dataset):
     _, runs = whole
     run = runs[1]  # bc-all on standardised observations
     returns = final_evaluation(run, small_dataset, trained_state(run, small_dataset), run.eval_episodes,
-                               seed_base=EVAL_SEED_BASE)
+                               seed_base=EVAL_SEED_BASE).returns
     assert returns.mean() == read(run)["evaluations"][-1]["return_mean"]
 
 
@@ -126,8 +126,26 @@ def test_a_run_folder_restores_the_learner_it_trained(whole):
     assert restored.spec() == run.spec() and restored.run_dir == run.run_dir
     state, learner = restore(restored)
     assert state["step"] == STEPS
-    returns = learner.evaluate(run.final_episodes, seed_base=FINAL_SEED_BASE)
+    returns = learner.evaluate(run.final_episodes, seed_base=FINAL_SEED_BASE).returns
     assert returns.tolist() == read(run)["final_evaluation"]["returns"]
+
+
+def test_a_longer_run_continues_a_finished_shorter_one_and_is_the_run_from_scratch(whole, tmp_path):
+    _, runs = whole
+    longer = dataclasses.replace(runs[0], steps=STEPS + 300, runs_root=tmp_path / "runs",
+                                 results_root=tmp_path / "results")
+    shutil.copytree(runs[0].run_dir, longer.run_dir.parent / runs[0].run_dir.name)
+    other_seed = dataclasses.replace(runs[0], seed=1, runs_root=longer.runs_root)  # not the same run: ignored
+    shutil.copytree(runs[0].run_dir, other_seed.run_dir)
+    write_json(other_seed.spec(), other_seed.run_dir / "run.json")
+    scratch = dataclasses.replace(longer, runs_root=tmp_path / "scratch", results_root=tmp_path / "scratch-results")
+    run_in_process([longer, scratch])
+    continued, fresh = read(longer), read(scratch)
+    assert continued["continued_from"] == runs[0].stem and continued["resumed_from_step"] == STEPS
+    assert fresh["continued_from"] is None and fresh["resumed_from_step"] == 0
+    assert continued["evaluations"][: STEPS // 100] == read(runs[0])["evaluations"]
+    assert ({k: v for k, v in continued.items() if k not in VOLATILE | {"continued_from"}}
+            == {k: v for k, v in fresh.items() if k not in VOLATILE | {"continued_from"}})
 
 
 def test_a_damaged_checkpoint_is_refused_before_a_run_resumes_from_it(whole, tmp_path):
@@ -272,7 +290,8 @@ def test_a_run_whose_scores_are_not_finite_writes_no_result(whole, tmp_path, mon
     victim = runs[0]
     victim.result_path.unlink()
     (victim.run_dir / "final.json").unlink()
-    monkeypatch.setattr(sweep, "final_evaluation", lambda *args, **kwargs: np.full(victim.final_episodes, np.nan))
+    monkeypatch.setattr(sweep, "final_evaluation",
+                        lambda *args, **kwargs: Rollouts(np.full(victim.final_episodes, np.nan), None))
     with pytest.raises(ResultError, match=re.escape(victim.label) + r": its result is not written.*final_evaluation "
                                                                       r"are \[nan"):
         run_in_process(runs)

@@ -258,6 +258,19 @@ def test_each_cell_shows_the_best_periodic_evaluation_and_the_expert_level():
     assert cells[9:11] == ["55.0 ± 5.0", "51.0"]
 
 
+def test_goal_conditioned_cells_show_their_final_success_rate_and_locomotion_ones_none():
+    goal = "pointmaze-umaze-random+expert"
+    runs = [result(s, [10, 20]) for s in range(2)]
+    for seed, rate in enumerate((0.5, 0.75)):
+        run = result(seed, [10, 20], dataset=goal)
+        run["final_evaluation"] = {**run["final_evaluation"], "success_rate": rate}
+        runs.append(run)
+    md = markdown(runs, 20_000, datasets=["hopper-random+expert", goal])
+    rates = md.split("## Final success rate")[1].split("##")[0]
+    assert f"| {goal} | 62.5 ± 12.5 (n=2) |" in rates and "hopper" not in rates
+    assert "## Final success rate" not in markdown(runs[:2], 20_000, datasets=["hopper-random+expert"])
+
+
 def test_a_run_is_set_beside_its_table1_cell(tmp_path):
     """The main job's comparison: each method's final score over its seeds from the results
     folder, the paper's number beside; without results, the paper's numbers alone."""

@@ -11,7 +11,7 @@ import pytest
 pytest.importorskip("gymnasium_robotics")
 
 from imitate_data import experts, goals, policies  # noqa: E402
-from imitate_data.collect import base_seed, evaluate  # noqa: E402
+from imitate_data.collect import base_seed, episode_returns, evaluate, roll_out  # noqa: E402
 from imitate_data.files import sha256_file  # noqa: E402
 from imitate_data.registry import GOAL_TASKS  # noqa: E402
 
@@ -73,6 +73,27 @@ def test_each_expert_succeeds_on_seeded_episodes(task):
     random = evaluate(env, policies.load_policy(task, "random", env.action_space), base_seed(task, "test"), 10,
                       progress=False)
     assert random.success_rate < 0.5 and random.mean_return < outcome.mean_return
+
+
+@pytest.mark.parametrize("task", ["pointmaze-umaze", "fetch-reach"])
+def test_a_roll_out_reports_whether_each_episode_ended_at_its_goal(task):
+    """The agents' evaluation: the expert reaches the goal, a policy that never moves does not,
+    and the returns are ``episode_returns``'s."""
+    env = goals.make_env(task)
+    expert, rng = policies.load_policy(task, "expert"), np.random.default_rng(0)
+    reached = roll_out(env, lambda obs: expert(obs, rng), 5, seed_base=100)
+    idle = roll_out(env, lambda obs: np.zeros(env.action_space.shape, env.action_space.dtype), 5, seed_base=100)
+    assert reached.successes.dtype == bool and reached.successes.shape == (5,)
+    assert reached.success_rate >= 0.8 and idle.success_rate <= 0.2
+    assert idle.returns.tolist() == episode_returns(env, lambda obs: np.zeros(env.action_space.shape), 5, 100).tolist()
+
+
+def test_a_roll_out_on_a_task_without_goals_reports_no_success():
+    from imitate_data.envs import make_env
+    from imitate_data.registry import env_id
+
+    env = make_env(env_id("hopper"))
+    assert roll_out(env, lambda obs: np.zeros(env.action_space.shape), 2, seed_base=0).successes is None
 
 
 def test_the_medium_replaces_actions_with_uniform_ones_at_its_rate():

@@ -167,3 +167,4 @@ def test_agents_train_on_the_flat_state(name, goal_datasets, tmp_path):
     history = train(name, goal_datasets["pointmaze-umaze-random+expert"], steps=20, eval_every=20, eval_episodes=1,
                     progress=False, out_dir=tmp_path, **fast)
     assert np.isfinite(history[-1]["normalized_score"]) and (tmp_path / "checkpoint.pt").exists()
+    assert 0.0 <= history[-1]["success_rate"] <= 1.0

@@ -53,7 +53,7 @@ def perturbed_returns(run: Path, scales: tuple[float, ...], draws: int, episodes
                     noise = torch.randn(p.shape, generator=generator, dtype=p.dtype)
                     # a one-element tensor has no spread to scale by; it stays as trained
                     p.copy_(trained[name] + scale * trained[name].std() * noise if p.numel() > 1 else trained[name])
-            returns = learner.evaluate(episodes, seed_base=FINAL_SEED_BASE)
+            returns = learner.evaluate(episodes, seed_base=FINAL_SEED_BASE).returns
             rows.append({"scale": scale, "draw": draw, "returns": returns.tolist(),
                          "d4rl_normalized_score": float(learner.dataset.d4rl_normalize_score(returns.mean()))})
     if result_path.exists() and state["step"] == spec["steps"]:

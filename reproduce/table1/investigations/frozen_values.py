@@ -68,7 +68,7 @@ def go_on(run: Run, checkpoint: Path, steps: int, eval_every: int, mode: str) ->
         else:
             frozen_values_update(learner)
         if step % eval_every == 0:
-            returns = learner.evaluate(run.eval_episodes)
+            returns = learner.evaluate(run.eval_episodes).returns
             evaluations.append({"step": step, "return_mean": float(returns.mean()),
                                 "d4rl_normalized_score": float(dataset.d4rl_normalize_score(returns.mean()))})
             tqdm.write(f"{mode} at {step}: D4RL {evaluations[-1]['d4rl_normalized_score']:.1f}")
