@@ -29,7 +29,7 @@ from agents.options import check_options, check_run_arguments, sizing_options
 from agents.precision import resolve_precision, update_precision
 from agents.registry import ALGORITHMS
 from imitate_data import Composition, ImitationDataset
-from imitate_data.collect import episode_returns
+from imitate_data.collect import Rollouts, roll_out
 from imitate_data.files import atomic_torch_save, available_memory, format_bytes
 from imitate_data.progress import progress_bar
 
@@ -68,10 +68,21 @@ def policy_action(algorithm: Algorithm) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def evaluate(algorithm: Algorithm, data: TrainingData, dataset: ImitationDataset, episodes: int,
-             seed_base: int = EVAL_SEED_BASE) -> np.ndarray:
-    """Undiscounted returns of deterministic actions over ``episodes`` seeded episodes."""
+             seed_base: int = EVAL_SEED_BASE) -> Rollouts:
+    """Deterministic actions over ``episodes`` seeded episodes: returns (and successes, on a
+    goal-conditioned task)."""
     with data.wrap_env(dataset.make_env()) as env:
-        return episode_returns(env, policy_action(algorithm), episodes, seed_base)
+        return roll_out(env, policy_action(algorithm), episodes, seed_base)
+
+
+def scores(dataset: ImitationDataset, rollouts: Rollouts) -> dict[str, float]:
+    """An evaluation's numbers: the returns' mean and std, both normalized scores of the mean,
+    and the success rate where the task reports one."""
+    mean = rollouts.returns.mean()
+    row = {"return_mean": float(mean), "return_std": float(rollouts.returns.std()),
+           "normalized_score": float(dataset.normalize_score(mean)),
+           "d4rl_normalized_score": float(dataset.d4rl_normalize_score(mean))}
+    return row if rollouts.success_rate is None else {**row, "success_rate": rollouts.success_rate}
 
 
 class OutOfMemory(ValueError):
@@ -165,7 +176,7 @@ class Learner:
                     logs = self.algorithm.update(batch, **update_options)
         return logs
 
-    def evaluate(self, episodes: int, seed_base: int = EVAL_SEED_BASE) -> np.ndarray:
+    def evaluate(self, episodes: int, seed_base: int = EVAL_SEED_BASE) -> Rollouts:
         return evaluate(self.algorithm, self.data, self.dataset, episodes, seed_base)
 
 
@@ -265,12 +276,8 @@ def _tensorboard(out: Path, learner: Learner, resume_step: int | None) -> Tensor
 
 
 def _evaluation_row(learner: Learner, step: int, episodes: int, logs: dict[str, torch.Tensor]) -> dict:
-    """A history row: the evaluation's returns and scores, and the last update's logs."""
-    returns, dataset = learner.evaluate(episodes), learner.dataset
-    return {"step": step, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-            "normalized_score": float(dataset.normalize_score(returns.mean())),
-            "d4rl_normalized_score": float(dataset.d4rl_normalize_score(returns.mean())),
-            **{k: float(v) for k, v in logs.items()}}
+    """A history row: the evaluation's scores (``scores``), and the last update's logs."""
+    return {"step": step, **scores(learner.dataset, learner.evaluate(episodes)), **{k: float(v) for k, v in logs.items()}}
 
 
 def _save(learner: Learner, out: Path, history: list[dict], step: int, compile: bool) -> None:

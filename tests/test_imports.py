@@ -15,7 +15,7 @@ PACKAGES = ("imitate_data", "agents")
 SHARED_WITH_AGENTS = {
     "imitate_data.nn": {"FP32Linear", "LOG_STD_MAX", "LOG_STD_MIN", "TwinQ", "gaussian_log_density", "orthogonal_init",
                         "tanh_log_det"},
-    "imitate_data.collect": {"episode_returns"},
+    "imitate_data.collect": {"Rollouts", "roll_out"},
     "imitate_data.files": {"TensorFileError", "atomic_file", "atomic_torch_save", "atomic_write_text",
                            "available_memory", "check_folder", "file_lock", "format_bytes", "load_tensors",
                            "machine_cores"},

@@ -32,6 +32,12 @@ def label(result: dict) -> str:
     return result["algorithm"] + (f" ({', '.join(extra)})" if extra else "")
 
 
+def final_success(result: dict) -> float | None:
+    """The final evaluation's success rate (else the last periodic one's); None on a task that
+    reports no success."""
+    return (result["final_evaluation"] or result["evaluations"][-1]).get("success_rate")
+
+
 def last_three(result: dict, scale: str) -> float:
     return float(np.mean([row[SCALES[scale]] for row in result["evaluations"][-3:]]))
 

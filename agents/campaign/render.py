@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.campaign.cells import (Cells, _cells, _mean_std, best_periodic, budget, expert_level, finding_key, label,
-                                   last_three, rising_cells)
+from agents.campaign.cells import (Cells, _cells, _mean_std, best_periodic, budget, expert_level, final_success,
+                                   finding_key, label, last_three, rising_cells)
 from agents.campaign.protocol import (EXTENSION_STEPS, FINDINGS, PROTOCOL, PROTOCOL_STEPS, REFERENCE_ROWS,
                                       critic_divergence, disagrees, final_score, paper_scores, read_notes)
 from agents.campaign.results import load_results
@@ -84,6 +84,25 @@ def _final_scores(table: Cells) -> list[str]:
                 text += " [{:.2f} ± {:.2f}]".format(*paper[(algorithm, dataset)])
             row.append(text)
         lines.append(f"| {dataset} | " + " | ".join(row) + " |")
+    return lines + _success_rates(table)
+
+
+def _success_rates(table: Cells) -> list[str]:
+    """The final success rates of the cells whose runs report one (the goal-conditioned tasks)."""
+    cells, columns, rows = table.groups, table.columns, table.rows
+    with_success = [(a, d) for d in rows for a in columns
+                    if cells.get((a, d)) and all(final_success(r) is not None for r in cells[(a, d)])]
+    rated = [a for a in columns if any(column == a for column, _ in with_success)]
+    if not with_success:
+        return []
+    lines = ["", "## Final success rate, % of episodes that end at the goal", "",
+             "On the goal-conditioned tasks: the fraction of the final evaluation's episodes whose last step "
+             "reports success, mean ± std over seeds.", "",
+             "| dataset | " + " | ".join(rated) + " |", "|---" * (len(rated) + 1) + "|"]
+    for dataset in dict.fromkeys(d for _, d in with_success):
+        lines.append(f"| {dataset} | " + " | ".join(
+            f"{_mean_std([100 * final_success(r) for r in cells[(a, dataset)]])} (n={len(cells[(a, dataset)])})"
+            if (a, dataset) in with_success else "missing" for a in rated) + " |")
     return lines
 
 

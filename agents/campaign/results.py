@@ -43,7 +43,7 @@ _REQUIRED = {"algorithm": str, "dataset": str, "seed": int, "steps": int, "preci
              "eval_episodes": int, "final_episodes": int, "evaluations": list, "last_evaluation": dict,
              "final_evaluation": (dict, type(None)), "wall_time_s": (int, float)}
 _OPTIONAL = {"compile": bool, "options": dict, "config": dict, "sizes": (dict, type(None)), "dataset_key": str,
-             "resumed_from_step": (int, type(None))}
+             "resumed_from_step": (int, type(None)), "continued_from": (str, type(None))}
 SCORE_KEYS = ("normalized_score", "d4rl_normalized_score")
 
 
