@@ -8,11 +8,11 @@ from dataclasses import dataclass
 
 import torch
 
-from agents.divergences import get_divergence
 from agents.algorithm import Algorithm
+from agents.campaign.recoil_settings import recoil_dataset_settings
+from agents.divergences import get_divergence
 from agents.losses import weighted_log_likelihood_loss
 from agents.networks import GaussianPolicy, TwinQ, ValueNet, adam, orthogonal_init, polyak
-from agents.campaign.recoil_settings import recoil_dataset_settings
 from agents.options import BATCH, DISCOUNT, LR, NON_NEGATIVE, POLYAK, POSITIVE, WIDTH, option
 
 

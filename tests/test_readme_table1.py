@@ -6,8 +6,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from agents.campaign.cells import _mean_std, cell_dataset, finding_key
-from agents.campaign.protocol import final_score, FINDINGS, paper_scores, read_findings
+from agents.campaign.cells import cell_dataset, finding_key, mean_std
+from agents.campaign.protocol import FINDINGS, final_score, paper_scores, read_findings
 from agents.campaign.results import load_results
 from imitate_data import list_datasets
 
@@ -43,7 +43,7 @@ def expected(results: list[dict], paper: tuple[float, float] | None) -> tuple[st
     bracket = f" [{paper[0]:.2f} ± {paper[1]:.2f}]" if paper else ""
     if not by_seed:
         return ("-" + bracket if paper else ""), ""
-    summary = _mean_std(list(by_seed.values()))
+    summary = mean_std(list(by_seed.values()))
     if len(by_seed) < 3:
         summary += f" (seed{'s' if len(by_seed) > 1 else ''} {', '.join(str(s) for s in sorted(by_seed))})"
     seeds = ", ".join(f"{by_seed[s]:.1f}" if s in by_seed else "-" for s in range(3))

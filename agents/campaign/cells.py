@@ -84,7 +84,7 @@ def budget(results: list[dict], steps: int, cells_per_column: dict[str, int] | N
     return rows
 
 
-def _mean_std(values: list[float], digits: int = 1) -> str:
+def mean_std(values: list[float], digits: int = 1) -> str:
     return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
 
 
@@ -104,11 +104,11 @@ def rising_cells(cells: Cells) -> list[tuple[str, str]]:
             if a in cells.columns and d in cells.rows and still_rising(group)]
 
 
-def _cells(results: list[dict], steps: int, algorithms: list[str] | None, datasets: list[str] | None) -> Cells:
+def table_cells(results: list[dict], steps: int, algorithms: list[str] | None, datasets: list[str] | None) -> Cells:
     """The cells at ``steps``. The extension table (``EXTENSION_STEPS``) holds the cells that
     the rule sends there from the protocol's length, and any others run to its length: only
     their columns and rows unless ``algorithms`` or ``datasets`` are given."""
-    extended = (rising_cells(_cells(results, PROTOCOL_STEPS, algorithms, datasets))
+    extended = (rising_cells(table_cells(results, PROTOCOL_STEPS, algorithms, datasets))
                 if steps == EXTENSION_STEPS else None)
     algorithm_of = {label(r): r["algorithm"] for r in results}  # the extended cells' labels too
     results = [r for r in results if r["steps"] == steps]
@@ -150,14 +150,14 @@ def cell_comparison(results_root: Path, dataset: str, steps: int = PROTOCOL_STEP
     its seeds at ``steps`` (ours and D4RL's scale) from the results under ``results_root``, with
     the paper's number where it has one; the paper's numbers alone where no result is there."""
     results = load_results(results_root) if Path(results_root).is_dir() else []
-    table = _cells(results, steps, None, [dataset])
+    table = table_cells(results, steps, None, [dataset])
     lines = []
     for column in table.columns:
         group = table.groups.get((column, dataset))
         paper = table.paper.get((column, dataset))
         if not group and not paper:
             continue
-        ours = (f"{_mean_std([final_score(r, 'ours') for r in group])} (D4RL {_mean_std([final_score(r, 'd4rl') for r in group])},"
+        ours = (f"{mean_std([final_score(r, 'ours') for r in group])} (D4RL {mean_std([final_score(r, 'd4rl') for r in group])},"
                 f" n={len(group)})" if group else "no result here")
         lines.append(f"{column}: {ours}" + (" [paper: {:.2f} ± {:.2f}]".format(*paper) if paper else ""))
     return lines

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.campaign.cells import (Cells, _cells, _mean_std, best_periodic, budget, expert_level, final_success,
-                                   finding_key, label, last_three, rising_cells)
+from agents.campaign.cells import (Cells, best_periodic, budget, expert_level, final_success, finding_key, label,
+                                   last_three, mean_std, rising_cells, table_cells)
 from agents.campaign.protocol import (EXTENSION_STEPS, FINDINGS, PROTOCOL, PROTOCOL_STEPS, REFERENCE_ROWS,
                                       critic_divergence, disagrees, final_score, paper_scores, read_notes)
 from agents.campaign.results import load_results
@@ -21,7 +21,7 @@ def markdown(results: list[dict], steps: int, algorithms: list[str] | None = Non
     """The results file. ``notes`` (``read_notes``): what each cell's runs show and what was
     checked, and ``reproduce/table1/run_cost.py``'s projected costs."""
     notes = notes or {}
-    table = _cells(results, steps, algorithms, datasets)
+    table = table_cells(results, steps, algorithms, datasets)
     used = [r for key, group in table.groups.items() if key not in table.shared for r in group]
     lines = _introduction(table, steps, used, command)
     lines += _final_scores(table)
@@ -78,7 +78,7 @@ def _final_scores(table: Cells) -> list[str]:
         row = []
         for algorithm in columns:
             group = cells.get((algorithm, dataset))
-            text = (f"{_mean_std([final_score(r, 'd4rl') for r in group])} (n={len(group)}{_runs_of(table, algorithm, dataset)})"
+            text = (f"{mean_std([final_score(r, 'd4rl') for r in group])} (n={len(group)}{_runs_of(table, algorithm, dataset)})"
                     if group else absent(algorithm, dataset))
             if (algorithm, dataset) in paper:
                 text += " [{:.2f} ± {:.2f}]".format(*paper[(algorithm, dataset)])
@@ -101,7 +101,7 @@ def _success_rates(table: Cells) -> list[str]:
              "| dataset | " + " | ".join(rated) + " |", "|---" * (len(rated) + 1) + "|"]
     for dataset in dict.fromkeys(d for _, d in with_success):
         lines.append(f"| {dataset} | " + " | ".join(
-            f"{_mean_std([100 * final_success(r) for r in cells[(a, dataset)]])} (n={len(cells[(a, dataset)])})"
+            f"{mean_std([100 * final_success(r) for r in cells[(a, dataset)]])} (n={len(cells[(a, dataset)])})"
             if (a, dataset) in with_success else "missing" for a in rated) + " |")
     return lines
 
@@ -122,11 +122,11 @@ def _every_cell(table: Cells) -> list[str]:
             if not group:
                 continue  # marked missing above
             seeds = ", ".join(f"{final_score(r, 'd4rl'):.1f} (seed {r['seed']})" for r in group)
-            lines.append(f"| {dataset} | {algorithm} | {len(group)}{_runs_of(table, algorithm, dataset)} | {_mean_std([final_score(r, 'd4rl') for r in group])} "
-                         f"| {_mean_std([final_score(r, 'ours') for r in group])} | {seeds} "
-                         f"| {_mean_std([last_three(r, 'd4rl') for r in group])} "
-                         f"| {_mean_std([last_three(r, 'ours') for r in group])} "
-                         f"| {_mean_std([best_periodic(r, 'd4rl') for r in group])} | {expert_level(group[0]):.1f} | {p} |")
+            lines.append(f"| {dataset} | {algorithm} | {len(group)}{_runs_of(table, algorithm, dataset)} | {mean_std([final_score(r, 'd4rl') for r in group])} "
+                         f"| {mean_std([final_score(r, 'ours') for r in group])} | {seeds} "
+                         f"| {mean_std([last_three(r, 'd4rl') for r in group])} "
+                         f"| {mean_std([last_three(r, 'ours') for r in group])} "
+                         f"| {mean_std([best_periodic(r, 'd4rl') for r in group])} | {expert_level(group[0]):.1f} | {p} |")
     return lines
 
 
@@ -205,7 +205,7 @@ def _findings(table: Cells, notes: dict) -> list[str]:
              if (a, d) in paper and disagrees(group, paper[(a, d)])]
 
     def against_paper(a: str, d: str, group: list[dict]) -> str:
-        ours = _mean_std([final_score(r, 'd4rl') for r in group])
+        ours = mean_std([final_score(r, 'd4rl') for r in group])
         return f"{ours} against " + "{:.2f} ± {:.2f}".format(*paper[(a, d)]) if (a, d) in paper else ours
 
     def finding(heading: str, text: str) -> list[str]:
@@ -241,7 +241,7 @@ def figure(results: list[dict], steps: int, path: Path, algorithms: list[str] | 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cells, columns, rows, paper, _, _ = _cells(results, steps, algorithms, datasets)
+    cells, columns, rows, paper, _, _ = table_cells(results, steps, algorithms, datasets)
     colours = {a: plt.get_cmap("tab10")(i % 10) for i, a in enumerate(columns)}
     ncols = min(3, len(rows))
     nrows = math.ceil(len(rows) / ncols)

@@ -30,8 +30,8 @@ import torch
 import imitate_data
 from agents import checkpoint as checkpoints
 from agents.algorithm import Algorithm
-from agents.campaign.results import (RESULTS_ROOT, RUNS_ROOT, ResultError, read_json, result_stems, check_result,
-                                     finished_result, key_of, stem_of, write_json)
+from agents.campaign.results import (RESULTS_ROOT, RUNS_ROOT, ResultError, check_result, finished_result, key_of,
+                                     read_json, result_stems, stem_of, write_json)
 from agents.loop import Learner, resolved_config, scores, train
 from agents.precision import native_bf16
 from agents.registry import ALGORITHMS

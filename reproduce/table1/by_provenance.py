@@ -43,8 +43,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from agents.campaign.runs import Run, restore
 from agents.loop import Learner
-from agents.campaign.runs import restore, Run
 from imitate_data.files import atomic_file
 
 RESULTS = Path(__file__).resolve().parents[2] / "results"

@@ -37,8 +37,8 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from agents.loop import Learner, policy_action
 from agents.campaign.results import load_results
+from agents.loop import Learner, policy_action
 from imitate_data import load_dataset
 from imitate_data.files import atomic_file
 

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from agents.campaign.runs import FINAL_SEED_BASE, restore, Run
+from agents.campaign.runs import FINAL_SEED_BASE, Run, restore
 from imitate_data.files import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parents[3] / "results"

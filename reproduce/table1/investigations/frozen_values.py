@@ -28,8 +28,8 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from agents.loop import Learner
 from agents.campaign.runs import Run, trained_learner, trained_state
+from agents.loop import Learner
 from imitate_data import load_dataset
 from imitate_data.files import atomic_write_text
 

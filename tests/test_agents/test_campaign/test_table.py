@@ -9,7 +9,7 @@ import pytest
 from agents.campaign.cells import budget, cell_comparison
 from agents.campaign.protocol import critic_divergence, disagrees, read_findings, read_notes, still_rising
 from agents.campaign.render import markdown, write_table
-from agents.campaign.results import load_results, ResultError, stem_of
+from agents.campaign.results import ResultError, load_results, stem_of
 
 
 def result(seed: int, curve: list[float], wall: float = 3600.0, resumed: int | None = None,
