@@ -13,6 +13,7 @@ from imitate_data.progress import progress_bar
 
 from imitate_data import compose, sources, storage, transition_cache
 from imitate_data.envs import EnvironmentRefused, check_recorded_env, spec_from_json
+from imitate_data.episode import content_digest
 from imitate_data.errors import DatasetError
 from imitate_data.registry import DatasetSizes
 
@@ -82,7 +83,7 @@ def verify_minari_dataset(dataset_id: str, progress: bool = False, env_id: str |
         return problems + [str(e)]
     if steps != metadata["total_steps"]:
         problems.append(f"{dataset_id}: episodes hold {steps} steps, metadata says {metadata['total_steps']}")
-    if storage.content_digest(digests) != metadata.get("content_sha256"):
+    if content_digest(digests) != metadata.get("content_sha256"):
         problems.append(f"{dataset_id}: content checksum differs from content_sha256 in its metadata")
     return problems
 

@@ -285,8 +285,8 @@ def test_a_verified_cache_is_not_hashed_again_until_it_changes(copy_root, monkey
     load_dataset("hopper-random+expert", sizes=SMALL, build=False)  # the copy: new inodes, so hashed once
     assert (_cache() / transition_cache.STAMP_FILE).is_file()
     hashed = []
-    real = storage.sha256_file
-    monkeypatch.setattr(storage, "sha256_file", lambda p: hashed.append(Path(p).name) or real(p))
+    real = transition_cache.sha256_file
+    monkeypatch.setattr(transition_cache, "sha256_file", lambda p: hashed.append(Path(p).name) or real(p))
     transition_cache._VERIFIED.clear()  # as a new process: only the stamp on disk
     load_dataset("hopper-random+expert", sizes=SMALL, build=False)
     assert hashed == []
@@ -795,7 +795,7 @@ def test_an_update_that_asks_for_more_memory_than_there_is_names_the_options(sma
 
 def test_a_cache_larger_than_the_memory_is_refused_before_it_is_made(copy_root, monkeypatch):
     shutil.rmtree(_cache())
-    monkeypatch.setattr(storage, "available_memory", lambda: 1 << 10)
+    monkeypatch.setattr(transition_cache, "available_memory", lambda: 1 << 10)
     with pytest.raises(DatasetError, match=r"needs about [\d.]+ KiB for \d+ transitions, but 1.0 KiB are available.*"
                                            r"--sizes offline_steps"):
         load_dataset("hopper-random+expert", sizes=SMALL, progress=False)

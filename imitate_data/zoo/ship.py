@@ -28,7 +28,7 @@ from imitate_data.registry import D4RL_REF_SCORES, env_id
 from imitate_data.zoo.train import SACConfig, default_run_dir
 
 MEDIUM_RANGE = (0.25, 0.45)
-# The zoo issue's minimum expert returns (deterministic, Gymnasium v5) within 1M env steps. A run
+# The zoo's target: minimum expert returns (deterministic, Gymnasium v5) within 1M env steps. A run
 # that ends below its minimum at 1M steps ships its best snapshot; datasets.md states the gap.
 SHIP_MINIMUM = {"hopper": 2500.0, "walker2d": 3800.0, "halfcheetah": 9000.0, "ant": 3500.0}
 

@@ -38,10 +38,11 @@ from tqdm import tqdm
 
 from agents.campaign.recoil_settings import RULE_ORDER, critic_not_finite, judge_critic_run
 from agents.campaign.results import write_json
+from agents.checkpoint import holding
 from agents.loop import Learner
 from agents.registry import ALGORITHMS
 from imitate_data import list_datasets, load_dataset
-from imitate_data.files import atomic_torch_save
+from imitate_data.files import TensorFileError, atomic_torch_save, load_tensors
 
 ROOT = Path(__file__).resolve().parents[2]
 ReCOIL = ALGORITHMS["recoil"]
@@ -89,6 +90,15 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
         reason, finished = judge_critic_run(result, ReCOIL.Config(), steps)
         if reason is not None or finished or not run:
             return {**result, "passed": reason is None and finished, "reason": reason}
+    checkpoint.parent.mkdir(parents=True, exist_ok=True)
+    with holding(checkpoint.parent):  # a second process on the same setting is refused, not interleaved
+        return _train_setting(dataset_name, temperature, layernorm, steps, record_every, precision, seed)
+
+
+def _train_setting(dataset_name: str, temperature: float, layernorm: bool, steps: int, record_every: int,
+                   precision: str, seed: int) -> dict:
+    name, path = setting_name(temperature, layernorm), result_path(dataset_name, temperature, layernorm)
+    checkpoint = RUNS / dataset_name / name / "checkpoint.pt"
     dataset = load_dataset(dataset_name)
     # the dataclass defaults but for the setting tried, as the rule compares settings, not the task's choice
     learner = Learner.build("recoil", dataset, steps=steps, seed=seed, precision=precision,
@@ -100,13 +110,15 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
     probe_is_expert = torch.as_tensor(np.asarray(dataset.offline.is_expert)[probe.numpy()]).float()
     step = 0
     if checkpoint.exists():
-        state = torch.load(checkpoint, weights_only=True)
+        try:
+            state = load_tensors(checkpoint)
+        except TensorFileError as e:
+            raise TensorFileError(f"{checkpoint}: {e}. Delete it to run the setting again from its start.") from None
         agent.load_state_dict(state["algorithm"])
         generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         step, records = state["step"], state["records"]
     learner.compile()  # as train(compile=True), the setting of the Table 1 runs
-    checkpoint.parent.mkdir(parents=True, exist_ok=True)
     reason = critic_not_finite(records["step"], records["q_max_abs"])
     bar = tqdm(total=steps, initial=step, desc=f"{dataset_name} {name}", dynamic_ncols=True)
     while step < steps and reason is None:

@@ -224,3 +224,41 @@ def test_the_actor_schedule_is_the_released_cosine_and_holds_at_zero_after_it(sm
     expected = [3e-4 * 0.5 * (1 + math.cos(math.pi * min(t, 4) / 4)) for t in range(7)]
     assert rates == pytest.approx(expected, abs=1e-12)
     assert ReCOILConfig().actor_decay_steps == 1_000_000  # learner_imitate.py: decay over max_steps
+
+
+def test_a_setting_held_by_another_process_is_refused_not_interleaved(tmp_path, monkeypatch):
+    """Two runs of the settings script on one dataset would write one checkpoint in turns: the
+    second is refused while the first holds the setting's folder."""
+    import importlib.util
+    import sys
+    import threading
+
+    from agents.checkpoint import holding
+    from imitate_data import FolderInUse
+
+    script = Path(__file__).resolve().parents[2] / "reproduce" / "table1" / "recoil_settings.py"
+    spec = importlib.util.spec_from_file_location("recoil_settings_script", script)
+    settings = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, settings)  # its dataclasses look their module up there
+    spec.loader.exec_module(settings)
+    monkeypatch.setattr(settings, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(settings, "RESULTS", tmp_path / "results")
+    folder = tmp_path / "runs" / "hopper-random+expert" / "temp1-ln0"
+    folder.mkdir(parents=True)
+    held, release = threading.Event(), threading.Event()
+
+    def another_process() -> None:  # a lock holds across processes and threads, not within one thread
+        with holding(folder):
+            held.set()
+            release.wait(60)
+
+    holder = threading.Thread(target=another_process)
+    holder.start()
+    try:
+        assert held.wait(60)
+        with pytest.raises(FolderInUse, match="another run trains into it"):
+            settings.run_setting("hopper-random+expert", 1.0, False, 10, 5, "fp32")
+    finally:
+        release.set()
+        holder.join()
+    assert not (tmp_path / "results").exists()

@@ -327,10 +327,10 @@ def test_interrupted_build_leaves_nothing_that_loads(fresh_root, monkeypatch):
             raise KeyboardInterrupt  # as a kill in the middle of recording
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(storage, "write_minari_dataset", dies_during_second_write)
+    monkeypatch.setattr(minari_writer, "write_minari_dataset", dies_during_second_write)
     with pytest.raises(KeyboardInterrupt):
         load_dataset("hopper-random+expert", sizes=SMALL, progress=False)
-    monkeypatch.setattr(storage, "write_minari_dataset", real)
+    monkeypatch.setattr(minari_writer, "write_minari_dataset", real)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a half-written dataset would warn "Misconfigured"
         visible = minari.list_local_datasets()
