@@ -59,6 +59,15 @@ def test_resume_reproduces_the_uninterrupted_curve(name, small_dataset, tmp_path
     assert (tmp_path / "split" / "log.csv").exists() and (tmp_path / "split" / "curve.png").exists()
 
 
+@pytest.mark.parametrize("name", list(ALGORITHMS))
+def test_a_run_is_the_first_steps_of_a_longer_one(name, small_dataset):
+    """No algorithm's trajectory depends on the run's length, which a sweep relies on when it
+    continues a shorter run's checkpoint (``agents.campaign.runs.continue_shorter``)."""
+    kwargs = dict(eval_every=20, eval_episodes=1, progress=False, seed=3, **FAST[name])
+    longer = train(name, small_dataset, steps=60, **kwargs)
+    assert train(name, small_dataset, steps=40, **kwargs) == longer[:2]
+
+
 def test_fused_backward_gives_autograds_gradients():
     policy = GaussianPolicy(11, 3)
     obs, actions = torch.randn(256, 11), torch.rand(256, 3) * 1.8 - 0.9
