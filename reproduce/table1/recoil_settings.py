@@ -92,13 +92,14 @@ def run_setting(dataset_name: str, temperature: float, layernorm: bool, steps: i
             return {**result, "passed": reason is None and finished, "reason": reason}
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
     with holding(checkpoint.parent):  # a second process on the same setting is refused, not interleaved
-        return _train_setting(dataset_name, temperature, layernorm, steps, record_every, precision, seed)
+        return _train_setting(dataset_name, temperature, layernorm, steps, record_every, precision, seed,
+                              checkpoint, path)
 
 
 def _train_setting(dataset_name: str, temperature: float, layernorm: bool, steps: int, record_every: int,
-                   precision: str, seed: int) -> dict:
-    name, path = setting_name(temperature, layernorm), result_path(dataset_name, temperature, layernorm)
-    checkpoint = RUNS / dataset_name / name / "checkpoint.pt"
+                   precision: str, seed: int, checkpoint: Path, path: Path) -> dict:
+    """``run_setting``'s updates, in the setting's folder it holds: from ``checkpoint`` if there is one,
+    the result written to ``path``."""
     dataset = load_dataset(dataset_name)
     # the dataclass defaults but for the setting tried, as the rule compares settings, not the task's choice
     learner = Learner.build("recoil", dataset, steps=steps, seed=seed, precision=precision,
@@ -120,7 +121,7 @@ def _train_setting(dataset_name: str, temperature: float, layernorm: bool, steps
         step, records = state["step"], state["records"]
     learner.compile()  # as train(compile=True), the setting of the Table 1 runs
     reason = critic_not_finite(records["step"], records["q_max_abs"])
-    bar = tqdm(total=steps, initial=step, desc=f"{dataset_name} {name}", dynamic_ncols=True)
+    bar = tqdm(total=steps, initial=step, desc=f"{dataset_name} {checkpoint.parent.name}", dynamic_ncols=True)
     while step < steps and reason is None:
         sums = {k: 0.0 for k in ("critic_loss", "value_loss", "v_mean", "q_expert_mean", "awr_weight_mean",
                                  "awr_weight_capped")}
